@@ -1,0 +1,35 @@
+"""Exceptions that the command line turns into one-line messages.
+
+Every error caused by the user's input or options derives from `McubedError`;
+the CLI prints its message without a traceback and exits with status 2.
+Anything else is a bug and is reported as an internal error.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class McubedError(Exception):
+    """Base class of the errors mcubed reports to the user in one line."""
+
+
+class InputError(McubedError):
+    """Input data that cannot be used, with the file it came from.
+
+    Parameters
+    ----------
+    source : str or Path or None
+        The file or folder at fault, named first in the message.
+    problem : str
+        What is wrong, as a short phrase.
+    """
+
+    def __init__(self, source: str | Path | None, problem: str):
+        self.source = None if source is None else str(source)
+        self.problem = problem
+        super().__init__(problem if source is None else f"{source}: {problem}")
+
+
+class ParameterError(McubedError):
+    """An option value outside what the pipeline accepts."""
