@@ -1,0 +1,296 @@
+"""Scoring a result against ground truth, on small synthetic arrays."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mcubed.errors import InputError
+from mcubed.evaluate import KEY_JOINT_WORDS, evaluate, evaluation_dict, format_evaluation
+from mcubed.groundtruth import GroundTruth
+from mcubed.output import save_npz
+
+NAMES = ["pelvis", "spine", "head", "l_hip", "l_knee", "r_shoulder"]
+PARENTS = np.array([-1, 0, 1, 0, 3, 1])
+REST = np.array(
+    [[0.0, 0.0, 1.0], [0.0, 0.0, 1.3], [0.0, 0.0, 1.7], [0.15, 0.0, 0.95], [0.15, 0.0, 0.5], [-0.25, 0.0, 1.55]]
+)
+
+
+def make_gt(n_frames: int = 12, voxel_size: float = 0.02, rigid_head: bool = False, seed: int = 0) -> GroundTruth:
+    """A 6-body articulated figure moved by random joint rotations.
+
+    Joint j is where body j turns about its parent, so bodies and joints
+    correspond one to one, as in the ground-truth format.  With ``rigid_head``
+    the head never turns relative to the spine.
+    """
+    rng = np.random.default_rng(seed)
+    n = len(NAMES)
+    local = Rotation.from_rotvec(rng.normal(scale=0.5, size=(n_frames * n, 3))).as_matrix().reshape(n_frames, n, 3, 3)
+    if rigid_head:
+        local[:, 2] = np.eye(3)
+    rot = np.empty_like(local)
+    pos = np.empty((n_frames, n, 3))
+    rot[:, 0] = local[:, 0]
+    pos[:, 0] = REST[0] + np.linspace(0, 0.5, n_frames)[:, None] * [1, 0, 0]
+    for j in range(1, n):
+        p = PARENTS[j]
+        rot[:, j] = rot[:, p] @ local[:, j]
+        pos[:, j] = pos[:, p] + rot[:, p] @ (REST[j] - REST[p])
+    transforms = np.tile(np.eye(4), (n_frames, n, 1, 1))
+    transforms[:, :, :3, :3] = rot
+    transforms[:, :, :3, 3] = pos - np.einsum("tjab,jb->tja", rot, REST)
+    counts = 40 + np.arange(n_frames)
+    labels = np.concatenate([rng.integers(0, n, size=c) for c in counts]).astype(np.int32)
+    labels[::17] = -1  # a few voxels no body claims
+    return GroundTruth(
+        subject="test",
+        joint_names=list(NAMES),
+        joint_parents=PARENTS.copy(),
+        joint_positions=pos,
+        body_names=[f"{nm}_body" for nm in NAMES],
+        body_transforms=transforms,
+        voxel_labels=labels,
+        voxel_label_offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+        origin=np.zeros(3),
+        voxel_size=voxel_size,
+        grid_shape=(64, 64, 64),
+        fps=15.0,
+        up=2,
+    )
+
+
+def as_result(gt: GroundTruth) -> dict:
+    return {
+        "joint_names": np.array(gt.joint_names),
+        "joint_parents": gt.joint_parents.copy(),
+        "joint_positions": gt.joint_positions.copy(),
+        "body_names": np.array(gt.body_names),
+        "body_transforms": gt.body_transforms.copy(),
+        "voxel_labels": gt.voxel_labels.copy(),
+        "voxel_label_offsets": gt.voxel_label_offsets.copy(),
+    }
+
+
+def test_perfect_result():
+    gt = make_gt()
+    ev = evaluate(gt, gt)
+    assert ev.n_gt_joints == 5  # the root is a reference point, not a joint
+    assert ev.n_found == 5 and ev.missed == []
+    key = [n for n in NAMES[1:] if any(w in n for w in KEY_JOINT_WORDS)]
+    assert ev.n_key_joints == len(key) == 3 and ev.n_key_found == 3 and ev.key_missed == []
+    assert ev.mean_error_voxels == pytest.approx(0, abs=1e-12)
+    assert ev.rms_error_world == pytest.approx(0, abs=1e-12)
+    assert [r.pred_name for r in ev.joints] == [r.gt_name for r in ev.joints]
+    assert ev.purity == ev.coverage == ev.f_measure == pytest.approx(1.0)
+    assert ev.n_true_bodies == ev.n_pred_bodies == 6 and ev.merged_bodies == []
+    assert ev.n_voxels == np.count_nonzero(gt.voxel_labels >= 0)
+    assert ev.bone_cv_median_pct == pytest.approx(ev.gt_bone_cv_median_pct)
+    assert ev.bone_cv_max_pct == pytest.approx(ev.gt_bone_cv_max_pct)
+    assert ev.gt_bone_cv_max_pct < 1e-6  # rigid bones
+    assert ev.accel_ratio == pytest.approx(1.0)
+    # A dict of arrays gives the same figures.
+    assert evaluation_dict(evaluate(as_result(gt), gt))["f_measure"] == pytest.approx(1.0)
+
+
+def test_shifted_joints_give_their_shift():
+    gt = make_gt(voxel_size=0.03)
+    res = as_result(gt)
+    res["joint_positions"] = res["joint_positions"] + [2 * 0.03, 0, 0]
+    ev = evaluate(res, gt)
+    assert ev.n_found == 5
+    assert ev.mean_error_voxels == pytest.approx(2.0)
+    assert ev.mean_error_world == pytest.approx(0.06)
+    assert ev.key_mean_error_voxels == pytest.approx(2.0)
+    assert ev.rms_error_voxels == pytest.approx(2.0)
+    assert all(r.error_voxels == pytest.approx(2.0) for r in ev.joints)
+    # Beyond the radius, joints are matched but not found.
+    res["joint_positions"] = gt.joint_positions + [6 * 0.03, 0, 0]
+    ev = evaluate(res, gt)
+    assert ev.n_found == 0 and ev.mean_error_voxels is None
+    assert ev.n_key_found == 0 and len(ev.key_missed) == 3
+    assert evaluate(res, gt, found_radius_voxels=6.5).n_found == 5
+
+
+def test_missing_joint_is_reported():
+    gt = make_gt()
+    res = as_result(gt)
+    keep = [0, 1, 2, 3, 5]  # drop l_knee
+    res["joint_names"] = res["joint_names"][keep]
+    res["joint_parents"] = np.array([-1, 0, 1, 0, 1])
+    res["joint_positions"] = res["joint_positions"][:, keep]
+    ev = evaluate(res, gt)
+    assert ev.n_found == 4 and ev.missed == ["l_knee"]
+    assert ev.key_missed == ["l_knee"] and ev.n_key_found == 2
+    row = next(r for r in ev.joints if r.gt_name == "l_knee")
+    assert not row.found and row.pred_name is None
+    assert "l_knee" in format_evaluation(ev)
+
+
+def test_root_joints_are_not_matched():
+    gt = make_gt()
+    res = as_result(gt)
+    # Predicting the root joint as a joint does not count; predicting a non-root
+    # joint at the GT root's position does not find anything either.
+    res["joint_parents"] = np.array([-1, 0, 1, 0, 3, 1])
+    ev = evaluate(res, gt)
+    assert {r.gt_name for r in ev.joints} == set(NAMES[1:])
+    assert all(r.pred_name != "pelvis" for r in ev.joints)
+
+
+def test_matching_maximises_found_joints():
+    # p1 sits on g1 and is 4.9 voxels from g2; p2 is 4.9 from g1 and 5.1 from g2.
+    # A minimum-total-distance pairing takes (p1-g1, p2-g2) = 5.1 with one joint
+    # found; the right answer pairs (p1-g2, p2-g1), both within 5 voxels.
+    gt = make_gt(n_frames=3, voxel_size=1.0)
+    gt.joint_names = ["root", "g1", "g2"]
+    gt.joint_parents = np.array([-1, 0, 0])
+    g = np.array([[0.0, 0, -10], [0, 0, 0], [4.9, 0, 0]])
+    gt.joint_positions = np.repeat(g[None], 3, axis=0)
+    x = (24.01 - 2.0) / 9.8
+    p = np.array([[0.0, 0, -10], [0, 0, 0], [x, np.sqrt(24.01 - x * x), 0]])
+    res = {"joint_names": np.array(["r", "p1", "p2"]), "joint_parents": np.array([-1, 0, 0]),
+           "joint_positions": np.repeat(p[None], 3, axis=0)}
+    ev = evaluate(res, gt)
+    assert ev.n_found == 2
+    assert {r.gt_name: r.pred_name for r in ev.joints} == {"g1": "p2", "g2": "p1"}
+    assert ev.mean_error_voxels == pytest.approx(4.9)
+    assert ev.purity is None  # no labels in the result: segmentation not scored
+
+
+def test_permuted_body_labels_still_score_one():
+    gt = make_gt()
+    res = as_result(gt)
+    perm = np.array([4, 0, 5, 1, 3, 2]) + 10  # any non-negative ids
+    lab = res["voxel_labels"]
+    res["voxel_labels"] = np.where(lab >= 0, perm[np.maximum(lab, 0)], -1)
+    ev = evaluate(res, gt)
+    assert ev.purity == ev.coverage == ev.f_measure == pytest.approx(1.0)
+    # Huge sparse label values are renumbered, not allocated.
+    res["voxel_labels"] = np.where(lab >= 0, perm[np.maximum(lab, 0)] * 10**9, -1).astype(np.int64)
+    assert evaluate(res, gt).f_measure == pytest.approx(1.0)
+
+
+def test_rigidly_attached_bodies_are_merged():
+    gt = make_gt(rigid_head=True)
+    ev_gt = evaluate(gt, gt)
+    assert ev_gt.n_true_bodies == 5 and ev_gt.n_gt_bodies == 6
+    assert ev_gt.merged_bodies == [["spine_body", "head_body"]]
+    # Labelling head and spine separately splits one true body ...
+    assert ev_gt.purity == pytest.approx(1.0) and ev_gt.coverage < 1.0
+    # ... labelling them as one body is perfect.
+    res = as_result(gt)
+    res["voxel_labels"] = np.where(res["voxel_labels"] == 2, 1, res["voxel_labels"])
+    ev = evaluate(res, gt)
+    assert ev.purity == ev.coverage == ev.f_measure == pytest.approx(1.0)
+    assert "spine_body+head_body" in format_evaluation(ev)
+
+
+def test_small_relative_motion_is_not_merged():
+    gt = make_gt(rigid_head=True)
+    # Turn the head by 1° (beyond the 0.5° tolerance) in one frame.
+    gt.body_transforms = gt.body_transforms.copy()
+    turn = np.eye(4)
+    turn[:3, :3] = Rotation.from_rotvec([0, 0, np.radians(1.0)]).as_matrix()
+    gt.body_transforms[5, 2] = gt.body_transforms[5, 2] @ turn
+    assert evaluate(gt, gt).n_true_bodies == 6
+
+
+def test_everything_in_one_body():
+    gt = make_gt()
+    res = as_result(gt)
+    res["voxel_labels"] = np.zeros_like(res["voxel_labels"])
+    ev = evaluate(res, gt)
+    lab = gt.voxel_labels[gt.voxel_labels >= 0]
+    assert ev.coverage == pytest.approx(1.0)
+    assert ev.purity == pytest.approx(np.bincount(lab).max() / lab.size)
+    assert ev.purity < 0.3
+    assert ev.f_measure == pytest.approx(2 * ev.purity / (1 + ev.purity))
+    assert ev.n_pred_bodies == 6  # body_names of the result; clusters only without them
+
+
+def test_unassigned_voxels_never_count():
+    gt = make_gt()
+    res = as_result(gt)
+    lab = res["voxel_labels"].copy()
+    valid = np.flatnonzero(lab >= 0)
+    lab[valid[: valid.size // 4]] = -1
+    res["voxel_labels"] = lab
+    del res["body_names"]
+    ev = evaluate(res, gt)
+    frac = (valid.size // 4) / valid.size
+    assert ev.unassigned_fraction == pytest.approx(frac)
+    assert ev.purity == pytest.approx(1 - frac) and ev.coverage == pytest.approx(1 - frac)
+    assert ev.n_pred_bodies == 6
+
+
+def test_stretching_bones_and_jitter_show():
+    gt = make_gt(n_frames=30)
+    res = as_result(gt)
+    rng = np.random.default_rng(1)
+    res["joint_positions"] = gt.joint_positions + rng.normal(scale=0.5 * gt.voxel_size, size=gt.joint_positions.shape)
+    ev = evaluate(res, gt)
+    assert ev.n_found == 5
+    assert ev.bone_cv_median_pct > 0.5 > ev.gt_bone_cv_max_pct
+    assert ev.accel_ratio > 1.0
+    assert ev.accel_pred > ev.accel_gt > 0
+
+
+def test_files_folder_and_json(tmp_path):
+    gt = make_gt()
+    gt_path = tmp_path / "gt.npz"
+    gt.save(gt_path)
+    out = tmp_path / "OUT"
+    save_npz(out / "motion.npz", **as_result(gt))
+    ev = evaluate(out, gt_path)
+    assert ev.f_measure == pytest.approx(1.0) and ev.n_found == 5
+    assert ev.result == str(out / "motion.npz")
+    d = evaluation_dict(ev)
+    back = json.loads(json.dumps(d, allow_nan=False))
+    assert back["n_found"] == 5 and back["joints"][0]["gt_name"] == "spine"
+    text = format_evaluation(ev)
+    assert "5 / 5" in text and "purity" in text
+    assert evaluate(out / "motion.npz", gt_path).n_found == 5
+
+
+def test_mismatched_frames_and_voxels_are_input_errors(tmp_path):
+    gt = make_gt(n_frames=12)
+    other = make_gt(n_frames=10)
+    out = tmp_path / "OUT"
+    save_npz(out / "motion.npz", **as_result(other))
+    with pytest.raises(InputError, match="10 frames, ground truth 12") as info:
+        evaluate(out, gt)
+    assert str(info.value).startswith(str(out / "motion.npz"))
+
+    res = as_result(gt)
+    res["voxel_labels"] = res["voxel_labels"][:-3]
+    res["voxel_label_offsets"] = res["voxel_label_offsets"].copy()
+    res["voxel_label_offsets"][-1] -= 3
+    with pytest.raises(InputError, match="voxels"):
+        evaluate(res, gt)
+
+    res = as_result(gt)
+    res["voxel_label_offsets"] = res["voxel_label_offsets"].copy()
+    res["voxel_label_offsets"][3] += 1
+    with pytest.raises(InputError, match="frame 2 has"):
+        evaluate(res, gt)
+
+
+def test_bad_result_files(tmp_path):
+    gt = make_gt()
+    with pytest.raises(InputError, match="no such result"):
+        evaluate(tmp_path / "nothing", gt)
+    bad = tmp_path / "motion.npz"
+    bad.write_text("not a zip")
+    with pytest.raises(InputError, match="not a readable"):
+        evaluate(bad, gt)
+    save_npz(bad, joint_names=np.array(["a"]))
+    with pytest.raises(InputError, match="missing key 'joint_parents'"):
+        evaluate(bad, gt)
+    res = as_result(gt)
+    res["joint_positions"] = res["joint_positions"][:, :, :2]
+    with pytest.raises(InputError, match="joint_positions"):
+        evaluate(res, gt)
