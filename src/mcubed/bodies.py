@@ -1,0 +1,145 @@
+"""Rigid motion of the identified bodies.
+
+A body's pose in frame t relative to the reference frame is the rotation and
+translation that best carry its tracked ellipsoids from the reference frame to
+frame t: a weighted Kabsch (orthogonal Procrustes) fit on
+
+* the ellipsoid centres about the body's centroid (weight: voxel count), and
+* the ellipsoid axes, each weighted by how well its direction is defined: an axis
+  whose radius differs little from another's can turn freely in their plane
+  (the two minor axes of a limb), so it gets a weight near zero;
+* plus a small pull towards the previous frame's rotation, which fixes the one
+  rotation the data cannot see (the spin of a cylindrical limb about its axis)
+  to "no spin" instead of noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .matching import Paths
+
+
+@dataclass
+class BodyMotion:
+    """Rigid poses of B bodies over T frames.
+
+    Attributes
+    ----------
+    rotations : ndarray [T, B, 3, 3]
+        Rotation of each body from the reference frame.
+    translations : ndarray [T, B, 3]
+        So that a point x of body b in the reference frame is at
+        ``rotations[t, b] @ x + translations[t, b]`` in frame t (voxel units).
+    """
+
+    rotations: np.ndarray
+    translations: np.ndarray
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.rotations.shape[0])
+
+    def apply(self, t: int, b: int, x: np.ndarray) -> np.ndarray:
+        """Move reference-frame points ``x`` [..., 3] of body ``b`` to frame ``t``."""
+        return x @ self.rotations[t, b].T + self.translations[t, b]
+
+    def matrices(self) -> np.ndarray:
+        """The poses as 4×4 homogeneous matrices [T, B, 4, 4]."""
+        t, b = self.rotations.shape[:2]
+        m = np.zeros((t, b, 4, 4))
+        m[..., :3, :3] = self.rotations
+        m[..., :3, 3] = self.translations
+        m[..., 3, 3] = 1.0
+        return m
+
+
+def kabsch(h: np.ndarray) -> np.ndarray:
+    """The rotations R minimising Σ w |R a − b|² given ``h = Σ w b aᵀ`` [..., 3, 3].
+
+    (a: reference vectors, b: current vectors; the maximiser of trace(Rᵀ h).)
+    """
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(u @ vt))
+    d[d == 0] = 1.0
+    fix = np.ones(h.shape[:-2] + (3,))
+    fix[..., 2] = d
+    return (u * fix[..., None, :]) @ vt
+
+
+def axis_weights(radii: np.ndarray) -> np.ndarray:
+    """How well each principal axis direction is defined, from the radii [..., 3].
+
+    An axis is defined by how different its radius is from both others.
+    """
+    r = np.maximum(radii, 1e-9)
+    w = np.empty_like(r)
+    for i in range(3):
+        j, k = [a for a in range(3) if a != i]
+        w[..., i] = np.minimum(np.abs(r[..., i] - r[..., j]), np.abs(r[..., i] - r[..., k])) / r.max(-1)
+    return w
+
+
+def body_motion(
+    paths: Paths,
+    body_of_path: np.ndarray,
+    n_bodies: int,
+    reference: int = 0,
+    prior_weight: float = 0.05,
+) -> BodyMotion:
+    """Rigid pose of every body in every frame from its ellipsoid paths.
+
+    Parameters
+    ----------
+    paths : Paths
+        Tracked ellipsoids (voxel units).
+    body_of_path : ndarray [N] int
+        Body of each path (-1: none).
+    n_bodies : int
+    reference : int
+        The frame in which every pose is the identity.
+    prior_weight : float
+        Weight of the previous frame's rotation relative to the body's total
+        data weight.
+
+    Returns
+    -------
+    BodyMotion
+    """
+    t_count = paths.n_frames
+    rot = np.tile(np.eye(3), (t_count, n_bodies, 1, 1))
+    trans = np.zeros((t_count, n_bodies, 3))
+    for b in range(n_bodies):
+        ids = np.flatnonzero(body_of_path == b)
+        if ids.size == 0:
+            continue
+        w_c = paths.counts[reference, ids].astype(float)
+        w_c = w_c / max(w_c.sum(), 1e-9)
+        c0 = paths.centers[reference, ids]
+        cbar0 = w_c @ c0
+        a0 = paths.axes[reference, ids]  # [n, 3, 3], columns are axes
+        w_ax = axis_weights(paths.radii[reference, ids]) * w_c[:, None]  # [n, 3]
+        arm0 = c0 - cbar0
+        # Scale the axis terms like the centre terms: an axis is a unit vector,
+        # a centre offset is as long as the body.
+        length = float(np.sqrt(w_c @ (arm0**2).sum(1))) if ids.size > 1 else 0.0
+        ax_scale = max(float(paths.radii[reference, ids].max()), length, 1.0)
+        data_weight = float(w_c @ (arm0**2).sum(1) + (w_ax.sum() * ax_scale**2))
+        lam = prior_weight * max(data_weight, 1e-9)
+        prev = np.eye(3)
+        order = list(range(reference, t_count)) + list(range(reference - 1, -1, -1))
+        for t in order:
+            if t == reference - 1:
+                prev = np.eye(3)
+            ct = paths.centers[t, ids]
+            cbar = w_c @ ct
+            h = np.einsum("n,ni,nj->ij", w_c, ct - cbar, arm0)
+            h += ax_scale**2 * np.einsum("nk,nik,njk->ij", w_ax, paths.axes[t, ids], a0)
+            h += lam * prev
+            r = kabsch(h[None])[0]
+            rot[t, b] = r
+            trans[t, b] = cbar - r @ cbar0
+            prev = r
+    return BodyMotion(rotations=rot, translations=trans)

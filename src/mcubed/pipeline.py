@@ -1,0 +1,515 @@
+"""The M³ pipeline, steps 1–4, from a volume sequence to bodies, skeleton and motion.
+
+Data flow::
+
+    VolumeSequence ──surface──▶ per-frame voxel samples (kept for the whole run)
+        ──fitting (frame 1)──▶ ellipsoids ──matching (frames 2…T)──▶ Paths
+        ──identification──▶ bodies        (iterated on each remainder, see below)
+        ──bodies──▶ BodyMotion ──skeleton──▶ Skeleton, joint positions
+        ──labelling──▶ a body for every occupied voxel
+
+Iterative variant (default, as in M³): after a pass of steps 1–3, the largest body
+is kept, its voxels are removed from every frame, and steps 1–3 are repeated on
+each isolated remainder (the ellipsoids of the pass that touch each other without
+the removed body), recursively, until a pass finds a single body. Each remainder
+gets its own thresholds from its own extent and statistics, so small parts are
+resolved as finely as the whole subject.
+
+Only a weighted sample of each frame's voxels is kept between stages (all surface
+voxels plus a lattice of the interior, see `FrameVoxels.sample`); the volumes are
+read a second time at the end to label every occupied voxel, so memory stays
+bounded by the samples, not the volumes.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .bodies import BodyMotion, body_motion
+from .ellipsoid import EllipsoidSet
+from .errors import InputError, ParameterError
+from .fitting import FitParameters, Thresholds, adjacency, merge_stage, split_stage
+from .identification import GROUPINGS, IDENTIFICATION_CURVES, IdentifyParameters, identify_bodies
+from .matching import MATCHING_METHODS, MatchParameters, Paths, match_frame_paper, predict, track_frame
+from .labelling import ReferenceLabels, label_frame, nearest_labels, refine_reference_labels
+from .progress import progress
+from .registration import RegistrationParameters, Templates, register_sequence
+from .skeleton import JOINT_METHODS, Skeleton, build_skeleton, forward_joint_positions, paper_joints
+from .surface import frame_voxels
+from .volumes import Grid, VolumeSequence
+
+
+@dataclass(frozen=True)
+class Parameters:
+    """Every parameter of the pipeline; the defaults hold across subjects and scales.
+
+    Attributes
+    ----------
+    fit : FitParameters
+    match : MatchParameters
+    identify : IdentifyParameters
+    registration : RegistrationParameters
+    joints : str
+        ``"motion"`` (default) or ``"paper"`` (see `mcubed.skeleton`).
+    iterative : bool
+        Repeat steps 1–3 on each remainder after removing the largest body.
+    max_depth : int
+        Deepest level of that repetition.
+    min_part_voxels : float
+        Remainders smaller than this fraction of the subject's voxels are kept as
+        one body (too few voxels to split meaningfully).
+    """
+
+    fit: FitParameters = field(default_factory=FitParameters)
+    match: MatchParameters = field(default_factory=MatchParameters)
+    identify: IdentifyParameters = field(default_factory=IdentifyParameters)
+    registration: RegistrationParameters = field(default_factory=RegistrationParameters)
+    joints: str = "motion"
+    iterative: bool = True
+    max_depth: int = 4
+    min_part_voxels: float = 0.004
+
+    def validate(self) -> None:
+        if self.match.method not in MATCHING_METHODS:
+            raise ParameterError(f"matching must be one of {', '.join(MATCHING_METHODS)}")
+        if self.identify.grouping not in GROUPINGS:
+            raise ParameterError(f"identification grouping must be one of {', '.join(GROUPINGS)}")
+        if self.identify.curve not in IDENTIFICATION_CURVES:
+            raise ParameterError(f"identification curve must be one of {', '.join(IDENTIFICATION_CURVES)}")
+        if self.joints not in JOINT_METHODS:
+            raise ParameterError(f"joints must be one of {', '.join(JOINT_METHODS)}")
+        if not 0 < self.fit.split_fraction < 1:
+            raise ParameterError("split fraction must be between 0 and 1")
+        if self.fit.max_levels < 0 or self.max_depth < 0:
+            raise ParameterError("levels and depth must be non-negative")
+
+
+@dataclass
+class Samples:
+    """Per-frame weighted voxel samples of (part of) a sequence."""
+
+    points: list[np.ndarray]  # [S_t, 3] float voxel coordinates
+    surface: list[np.ndarray]  # [S_t] bool
+    weights: list[np.ndarray]  # [S_t] float
+    normals: list[np.ndarray]  # [S_t, 3] float32, outward, zero off the surface
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.points)
+
+    def subset(self, masks: list[np.ndarray]) -> "Samples":
+        return Samples([p[m] for p, m in zip(self.points, masks)],
+                       [s[m] for s, m in zip(self.surface, masks)],
+                       [w[m] for w, m in zip(self.weights, masks)],
+                       [n[m] for n, m in zip(self.normals, masks)])
+
+
+@dataclass
+class PassResult:
+    """Steps 1–3 on one (part of the) sequence.
+
+    Attributes
+    ----------
+    depth : int
+        0 for the whole subject, 1 for the remainders after removing its largest
+        body, and so on.
+    paths : Paths
+    labels : list of ndarray
+        Ellipsoid of each sample point of the pass, per frame.
+    body_of_path : ndarray [N]
+    thresholds : Thresholds
+    t_sp : float
+    integrals : ndarray [N, N]
+    """
+
+    depth: int
+    paths: Paths
+    labels: list[np.ndarray]
+    body_of_path: np.ndarray
+    thresholds: Thresholds
+    t_sp: float
+    integrals: np.ndarray
+
+
+@dataclass
+class Result:
+    """Everything the pipeline found.
+
+    Attributes
+    ----------
+    grid : Grid
+    n_frames : int
+    passes : list of PassResult
+        Steps 1–3 of every pass, the whole subject first.
+    paths : Paths
+        The ellipsoids that define the final bodies (from the pass that found each).
+    body_of_path : ndarray [N]
+    motion : BodyMotion
+        Body poses (voxel units).
+    skeleton : Skeleton
+        Bodies in tree order: body 0 is the root and parents precede children.
+    joint_positions : ndarray [T, B, 3]
+        World positions of the joints (joint b is where body b hangs from its parent).
+    body_transforms : ndarray [T, B, 4, 4]
+        World poses: a point x0 of body b in frame 0 is at ``M[t,b] @ inv(M[0,b]) @ x0``.
+    voxel_labels : ndarray [Σ M_t] int16
+    voxel_label_offsets : ndarray [T + 1] int64
+    body_names, joint_names : list of str
+    timings : dict of str to float
+        Seconds per stage.
+    parameters : Parameters
+    """
+
+    grid: Grid
+    n_frames: int
+    passes: list[PassResult]
+    paths: Paths
+    body_of_path: np.ndarray
+    motion: BodyMotion
+    skeleton: Skeleton
+    joint_positions: np.ndarray
+    body_transforms: np.ndarray
+    voxel_labels: np.ndarray
+    voxel_label_offsets: np.ndarray
+    body_names: list[str]
+    joint_names: list[str]
+    timings: dict[str, float]
+    parameters: Parameters
+
+    @property
+    def n_bodies(self) -> int:
+        return len(self.body_names)
+
+    @property
+    def joint_parents(self) -> np.ndarray:
+        return self.skeleton.parents
+
+
+class _Timer:
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    def add(self, stage: str, start: float) -> float:
+        now = time.perf_counter()
+        self.seconds[stage] = self.seconds.get(stage, 0.0) + now - start
+        return now
+
+
+def sample_sequence(volumes: VolumeSequence, timer: _Timer, show: bool) -> tuple[Samples, list[int]]:
+    """Read every frame once and keep its weighted voxel sample."""
+    pts, surf, wts, nrm, n_occ = [], [], [], [], []
+    start = time.perf_counter()
+    for t in progress(range(volumes.n_frames), "surface", show):
+        fv = frame_voxels(volumes.frame(t))
+        if fv.n_occupied == 0:
+            raise InputError(volumes.frame_source(t), f"frame {t} is empty (no occupied voxel)")
+        s = fv.sample()
+        normals = np.zeros((len(s.points), 3), np.float32)
+        # Sample rows are in occupied order, so the surface ones are in surface order.
+        normals[s.surface] = fv.surface_normals()
+        pts.append(s.points)
+        surf.append(s.surface)
+        wts.append(s.weights)
+        nrm.append(normals)
+        n_occ.append(fv.n_occupied)
+    timer.add("surface", start)
+    return Samples(pts, surf, wts, nrm), n_occ
+
+
+def run_pass(samples: Samples, params: Parameters, timer: _Timer, depth: int, show: bool) -> PassResult:
+    """Steps 1–3 on one set of per-frame samples."""
+    fit, match = params.fit, params.match
+    p0, s0, w0 = samples.points[0], samples.surface[0], samples.weights[0]
+    start = time.perf_counter()
+    thresholds = Thresholds.from_subject(p0, s0, fit)
+    labels0, ell0 = split_stage(p0, s0, thresholds.t_split, fit, weights=w0)
+    start = timer.add("split", start)
+    labels0, ell0 = merge_stage(p0, s0, labels0, thresholds.t_merge, fit, weights=w0)
+    start = timer.add("merge", start)
+
+    frames = [ell0]
+    labels = [labels0]
+    n = len(ell0)
+    splits = np.zeros(samples.n_frames, int)
+    merges = np.zeros(samples.n_frames, int)
+    raw = np.full(samples.n_frames, n)
+    radii = ell0.radii
+    label = "matching" if depth == 0 else f"matching (part, level {depth})"
+    for t in progress(range(1, samples.n_frames), label, show and depth == 0):
+        pts, surf, wts = samples.points[t], samples.surface[t], samples.weights[t]
+        if len(pts) == 0:
+            frames.append(frames[-1])
+            labels.append(np.zeros(0, np.intp))
+            continue
+        if match.method == "paper":
+            lab, ell, raw[t], splits[t], merges[t] = match_frame_paper(
+                pts, surf, frames[-1], thresholds.t_split, fit, match, weights=wts)
+        else:
+            pred = predict(frames[-1], frames[-2] if t > 1 else None, match.velocity_damping)
+            lab, ell = track_frame(pts, surf, pred, fit, match, radii=radii, weights=wts)
+        frames.append(ell)
+        labels.append(lab)
+    paths = Paths.stack(frames, splits, merges, raw)
+    start = timer.add("matching", start)
+
+    ident = identify_bodies(paths.centers, paths.counts[0], params.identify)
+    timer.add("identification", start)
+    return PassResult(depth=depth, paths=paths, labels=labels, body_of_path=ident.body_of_path,
+                      thresholds=thresholds, t_sp=ident.t_sp, integrals=ident.integrals)
+
+
+@dataclass
+class _Body:
+    """A final body: the pass that found it and its ellipsoids there."""
+
+    pass_index: int
+    paths: np.ndarray
+    masks: list[np.ndarray]  # per frame, which points of the whole-sequence samples
+
+
+def discover_bodies(samples: Samples, params: Parameters, timer: _Timer, show: bool):
+    """Steps 1–3 with the iterative variant; returns the passes and final bodies."""
+    passes: list[PassResult] = []
+    bodies: list[_Body] = []
+    total = float(samples.weights[0].sum())
+
+    def recurse(index_sets: list[np.ndarray], depth: int) -> None:
+        sub = samples.subset(index_sets)
+        pr = run_pass(sub, params, timer, depth, show)
+        passes.append(pr)
+        k = len(passes) - 1
+        body = pr.body_of_path
+        n_b = int(body.max()) + 1
+        size = np.bincount(body, weights=pr.paths.counts[0], minlength=n_b)
+        point_body = [body[lab] for lab in pr.labels]
+
+        def keep(b_ids: list[int]) -> None:
+            for b in b_ids:
+                bodies.append(_Body(k, np.flatnonzero(body == b),
+                                    [idx[pb == b] for idx, pb in zip(index_sets, point_body)]))
+
+        if not params.iterative or depth >= params.max_depth or n_b == 1:
+            keep(list(range(n_b)))
+            return
+        largest = int(np.argmax(size))
+        keep([largest])
+        rest = np.flatnonzero(body != largest)
+        # Remainders: the other ellipsoids, grouped by touching in the first frame.
+        comp = _components(sub.points[0], pr.labels[0], rest)
+        for c in comp:
+            in_c = np.zeros(len(pr.paths.counts[0]), bool)
+            in_c[c] = True
+            sets = [idx[in_c[lab]] for idx, lab in zip(index_sets, pr.labels)]
+            voxels = float(pr.paths.counts[0, c].sum())
+            if voxels < params.min_part_voxels * total or min(len(s) for s in sets) == 0:
+                # Too small (or vanishing) to analyse on its own: keep what this pass found.
+                keep(sorted(set(body[c].tolist())))
+                continue
+            recurse(sets, depth + 1)
+
+    recurse([np.arange(len(p)) for p in samples.points], 0)
+    return passes, bodies
+
+
+def _components(points: np.ndarray, labels: np.ndarray, ids: np.ndarray) -> list[np.ndarray]:
+    """Groups of the ellipsoids ``ids`` whose voxels touch (without the others)."""
+    keep = np.isin(labels, ids)
+    pairs = adjacency(points[keep], labels[keep])
+    parent = {int(i): int(i) for i in ids}
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for a, b in sorted(pairs):
+        ra, rb = find(a), find(b)
+        if ra != rb:
+            parent[max(ra, rb)] = min(ra, rb)
+    groups: dict[int, list[int]] = {}
+    for i in sorted(parent):
+        groups.setdefault(find(i), []).append(i)
+    return [np.array(g) for g in groups.values()]
+
+
+def run(
+    volumes: VolumeSequence,
+    params: Parameters | None = None,
+    show_progress: bool = False,
+) -> Result:
+    """Run steps 1–4 on a volume sequence.
+
+    Parameters
+    ----------
+    volumes : VolumeSequence
+        The input (see `mcubed.volumes.open_volumes`).
+    params : Parameters, optional
+        Defaults hold across subjects, scales and voxel sizes.
+    show_progress : bool
+        Show progress bars on stderr.
+
+    Returns
+    -------
+    Result
+    """
+    params = params or Parameters()
+    params.validate()
+    timer = _Timer()
+    samples, n_occupied = sample_sequence(volumes, timer, show_progress)
+    t_count = samples.n_frames
+
+    passes, found = discover_bodies(samples, params, timer, show_progress)
+    start = time.perf_counter()
+
+    # Gather the final bodies' paths into one set.
+    seg_paths = [passes[b.pass_index].paths for b in found]
+    centers = np.concatenate([p.centers[:, b.paths] for p, b in zip(seg_paths, found)], axis=1)
+    paths = Paths(
+        centers=centers,
+        axes=np.concatenate([p.axes[:, b.paths] for p, b in zip(seg_paths, found)], axis=1),
+        radii=np.concatenate([p.radii[:, b.paths] for p, b in zip(seg_paths, found)], axis=1),
+        counts=np.concatenate([p.counts[:, b.paths] for p, b in zip(seg_paths, found)], axis=1),
+        errors=np.concatenate([p.errors[:, b.paths] for p, b in zip(seg_paths, found)], axis=1),
+    )
+    body_of_path = np.concatenate([np.full(len(b.paths), i) for i, b in enumerate(found)])
+    n_bodies = len(found)
+    sample_labels = []
+    for t in range(t_count):
+        lab = np.full(len(samples.points[t]), -1, dtype=np.int16)
+        for i, b in enumerate(found):
+            lab[b.masks[t]] = i
+        sample_labels.append(lab)
+
+    motion = body_motion(paths, body_of_path, n_bodies)
+    start = timer.add("skeleton", start)
+
+    # Exact body motion: register each body's reference voxels to every frame,
+    # correct the reference labels with that motion, and register again.
+    reg = params.registration
+    targets = [(p[s], n[s]) for p, s, n in zip(samples.points, samples.surface, samples.normals)]
+    s0 = samples.surface[0]
+    ref_occupied = frame_voxels(volumes.frame(0)).occupied
+    ref_labels = nearest_labels(ref_occupied.astype(float), samples.points[0], sample_labels[0])
+    templates = Templates.from_labels(samples.points[0][s0], samples.normals[0][s0], sample_labels[0][s0],
+                                      n_bodies, reg.max_template_points)
+    motion, _ = register_sequence(templates, targets, motion, reg)
+    probe = np.unique(np.linspace(0, t_count - 1, min(t_count, 24)).round().astype(int))
+    crops = {}
+    for t in probe[probe != 0]:
+        fv = frame_voxels(volumes.frame(int(t)))
+        crops[int(t)] = (fv.lo, fv.crop)
+    ref_labels = refine_reference_labels(ref_occupied, ref_labels, motion, crops, n_bodies)
+    reference = ReferenceLabels.from_points(ref_occupied, ref_labels, n_bodies)
+    templates = Templates.from_labels(samples.points[0][s0], samples.normals[0][s0],
+                                      reference.lookup(samples.points[0][s0])[0], n_bodies,
+                                      reg.max_template_points)
+    motion, residuals = register_sequence(templates, targets, motion, reg)
+    start = timer.add("registration", start)
+
+    sizes = np.bincount(ref_labels, minlength=n_bodies)
+    contact_frames = [int(t) for t in probe[:: max(1, len(probe) // 8)]]
+    skeleton = build_skeleton(
+        motion,
+        [samples.points[t] for t in contact_frames],
+        [label_frame(samples.points[t], reference, motion, t) for t in contact_frames],
+        ref_occupied,
+        ref_labels,
+        sizes,
+    )
+    # Renumber bodies in tree order: root first, parents before children.
+    order = np.array(skeleton.order)
+    rank = np.empty(n_bodies, dtype=np.intp)
+    rank[order] = np.arange(n_bodies)
+    skeleton = Skeleton(
+        parents=np.array([rank[p] if p >= 0 else -1 for p in skeleton.parents[order]]),
+        order=list(range(n_bodies)),
+        joints=skeleton.joints[order],
+        contact=skeleton.contact[np.ix_(order, order)],
+        joint_residuals=skeleton.joint_residuals[order],
+    )
+    motion = BodyMotion(motion.rotations[:, order], motion.translations[:, order])
+    body_of_path = rank[body_of_path]
+    reference = ReferenceLabels.from_points(ref_occupied, rank[ref_labels].astype(np.int16), n_bodies)
+
+    if params.joints == "paper":
+        joints_vox = paper_joints(paths, body_of_path, skeleton)
+    else:
+        joints_vox = forward_joint_positions(skeleton, motion)
+    grid = volumes.grid
+    joint_positions = grid.to_world(joints_vox)
+    body_transforms = _world_transforms(motion, grid)
+    start = timer.add("skeleton", start)
+
+    labels, offsets = label_voxels(volumes, reference, motion, n_occupied, show_progress)
+    timer.add("labelling", start)
+
+    names = body_names(skeleton, joints_vox[0], grid.up)
+    return Result(
+        grid=grid,
+        n_frames=t_count,
+        passes=passes,
+        paths=paths,
+        body_of_path=body_of_path,
+        motion=motion,
+        skeleton=skeleton,
+        joint_positions=joint_positions,
+        body_transforms=body_transforms,
+        voxel_labels=labels,
+        voxel_label_offsets=offsets,
+        body_names=names,
+        joint_names=[n if i == 0 else f"{n}_joint" for i, n in enumerate(names)],
+        timings=timer.seconds,
+        parameters=params,
+    )
+
+
+def _world_transforms(motion: BodyMotion, grid: Grid) -> np.ndarray:
+    """Body poses in world units: x_world(t) = R x_world(0) + (o − R o + s t)."""
+    m = motion.matrices()
+    o = np.asarray(grid.origin)
+    r = m[..., :3, :3]
+    m[..., :3, 3] = o - np.einsum("tbij,j->tbi", r, o) + grid.voxel_size * m[..., :3, 3]
+    return m
+
+
+def label_voxels(volumes, reference: ReferenceLabels, motion: BodyMotion, n_occupied, show: bool):
+    """Body of every occupied voxel, frames concatenated in flatnonzero order."""
+    offsets = np.zeros(len(n_occupied) + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum(n_occupied)
+    out = np.empty(int(offsets[-1]), dtype=np.int16)
+    for t in progress(range(volumes.n_frames), "labelling", show):
+        occupied = frame_voxels(volumes.frame(t)).occupied
+        out[offsets[t] : offsets[t + 1]] = label_frame(occupied, reference, motion, t)
+    return out, offsets
+
+
+def body_names(skeleton: Skeleton, joints: np.ndarray, up: int) -> list[str]:
+    """Readable names: ``root``, then each chain leaving the root, named by where
+    it leaves it along the up axis (``upper``, ``lower`` or ``side``) and numbered,
+    with the depth along the chain: ``lower2_1`` is the first body of the second
+    lower chain. Branches within a chain get a letter suffix."""
+    n = len(skeleton.parents)
+    children: dict[int, list[int]] = {}
+    for b in range(n):
+        if skeleton.parents[b] >= 0:
+            children.setdefault(int(skeleton.parents[b]), []).append(b)
+    names = ["root"] + [""] * (n - 1)
+    extent = float(np.ptp(joints, axis=0).max()) or 1.0
+    counters: dict[str, int] = {}
+    for c in sorted(children.get(0, []), key=lambda b: tuple(np.round(joints[b], 3))):
+        rel = (joints[c, up] - joints[0, up]) / extent
+        kind = "upper" if rel > 0.15 else "lower" if rel < -0.15 else "side"
+        counters[kind] = counters.get(kind, 0) + 1
+        stack = [(c, f"{kind}{counters[kind]}", 1)]
+        while stack:
+            b, chain, depth = stack.pop()
+            names[b] = f"{chain}_{depth}"
+            kids = children.get(b, [])
+            for i, k in enumerate(kids):
+                branch = chain if len(kids) == 1 else f"{chain}{chr(ord('a') + i)}"
+                stack.append((k, branch, depth + 1))
+    return names

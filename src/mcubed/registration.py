@@ -1,0 +1,217 @@
+"""Rigid registration of each body's reference voxels to every frame (ICP).
+
+The poses from the ellipsoid paths (`mcubed.bodies`) are only as precise as the
+ellipsoids, whose voxel subsets shift a little from frame to frame. Each body's
+surface voxels in the reference frame are a rigid template; registering it to a
+frame's surface voxels by iterative closest points, starting from the ellipsoid
+pose, gives the body's pose from all of its voxels. Correspondences farther than
+a few times the median distance (voxels of a neighbouring body, a touching limb,
+a phantom volume) are dropped, and the same weak pull towards the starting
+rotation as in `mcubed.bodies` keeps the unobservable spin of a cylindrical limb
+where the ellipsoids put it.
+
+Frames are independent (each starts from its own ellipsoid pose), so they can be
+registered in any order or in parallel with the same result.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .bodies import BodyMotion
+
+
+@dataclass(frozen=True)
+class RegistrationParameters:
+    """Parameters of the per-frame ICP.
+
+    Attributes
+    ----------
+    iterations : int
+        ICP iterations per frame.
+    max_template_points : int
+        Surface voxels per body template (evenly thinned beyond that).
+    trim_factor : float
+        Correspondences farther than this many median distances are dropped.
+    min_trim_voxels : float
+        ... but never those closer than this (voxels).
+    min_normal_dot : float
+        Correspondences whose normals disagree more than this are dropped (the
+        other side of a limb, a neighbouring part's facing surface).
+    damping : float
+        Tikhonov damping of the 6×6 point-to-plane system, relative to its mean
+        eigenvalue: motions the surface does not constrain (the spin of a
+        cylinder, a slide along it) stay where the starting pose put them.
+    """
+
+    iterations: int = 5
+    max_template_points: int = 400
+    trim_factor: float = 2.5
+    min_trim_voxels: float = 1.5
+    min_normal_dot: float = 0.3
+    damping: float = 1e-3
+
+
+@dataclass
+class Templates:
+    """Reference surface points of every body, concatenated body by body.
+
+    Attributes
+    ----------
+    points : ndarray [P, 3]
+    normals : ndarray [P, 3]
+    body : ndarray [P] int (non-decreasing)
+    n_bodies : int
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    body: np.ndarray
+    n_bodies: int
+
+    @classmethod
+    def from_labels(cls, points: np.ndarray, normals: np.ndarray, labels: np.ndarray,
+                    n_bodies: int, max_points: int) -> "Templates":
+        """Thin each body's surface voxels to at most ``max_points`` (evenly).
+
+        Parameters
+        ----------
+        points, normals : ndarray [S, 3]
+            Surface voxels of the reference frame and their normals.
+        labels : ndarray [S] int
+            Body of each.
+        """
+        pts, nrm, body = [], [], []
+        for b in range(n_bodies):
+            idx = np.flatnonzero(labels == b)
+            if idx.size > max_points:
+                idx = idx[np.linspace(0, idx.size - 1, max_points).round().astype(int)]
+            pts.append(points[idx])
+            nrm.append(normals[idx])
+            body.append(np.full(idx.size, b))
+        return cls(np.concatenate(pts), np.concatenate(nrm), np.concatenate(body), n_bodies)
+
+
+def rodrigues(omega: np.ndarray) -> np.ndarray:
+    """Rotation matrices [..., 3, 3] of rotation vectors ``omega`` [..., 3]."""
+    from scipy.spatial.transform import Rotation
+
+    flat = omega.reshape(-1, 3)
+    return Rotation.from_rotvec(flat).as_matrix().reshape(omega.shape[:-1] + (3, 3))
+
+
+def register_frame(
+    templates: Templates,
+    target: np.ndarray,
+    target_normals: np.ndarray,
+    rotations: np.ndarray,
+    translations: np.ndarray,
+    params: RegistrationParameters,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Refine all bodies' poses in one frame by point-to-plane ICP.
+
+    Parameters
+    ----------
+    templates : Templates
+    target, target_normals : ndarray [M, 3]
+        The frame's surface voxels and their outward normals.
+    rotations, translations : ndarray [B, 3, 3], [B, 3]
+        Starting poses.
+    params : RegistrationParameters
+
+    Returns
+    -------
+    rotations, translations : ndarray
+        Refined poses.
+    residual : ndarray [B]
+        RMS point-to-plane distance of the kept correspondences (voxels).
+    """
+    n_b = templates.n_bodies
+    p, pn, body = templates.points, templates.normals, templates.body
+    counts = np.bincount(body, minlength=n_b)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    present = counts > 0
+    rot = rotations.copy()
+    trans = translations.copy()
+    residual = np.zeros(n_b)
+    if len(target) == 0 or len(p) == 0:
+        return rot, trans, residual
+    tree = cKDTree(target)
+    for _ in range(params.iterations):
+        x = np.einsum("nij,nj->ni", rot[body], p) + trans[body]
+        xn = np.einsum("nij,nj->ni", rot[body], pn)
+        dist, idx = tree.query(x, k=1)
+        y = target[idx]
+        n = target_normals[idx]
+        med = _segment_median(dist, starts, counts)
+        keep = (dist <= np.maximum(params.trim_factor * med, params.min_trim_voxels)[body]) & (
+            np.einsum("ni,ni->n", xn, n) >= params.min_normal_dot)
+        w = keep.astype(float)
+        wsum = _segment_sum(w, starts, counts)
+        centre = _segment_sum(w[:, None] * x, starts, counts) / np.maximum(wsum, 1e-9)[:, None]
+        d = x - centre[body]
+        a = np.concatenate([np.cross(d, n), n], axis=1)  # [P, 6]
+        r = np.einsum("ni,ni->n", n, y - x)
+        ata = _segment_sum((w[:, None, None] * a[:, :, None] * a[:, None, :]).reshape(-1, 36),
+                           starts, counts).reshape(n_b, 6, 6)
+        atb = _segment_sum(w[:, None] * a * r[:, None], starts, counts)
+        scale = np.trace(ata, axis1=1, axis2=2) / 6.0
+        ata += (params.damping * np.maximum(scale, 1e-9))[:, None, None] * np.eye(6)
+        good = present & (wsum >= 6)
+        delta = np.zeros((n_b, 6))
+        if good.any():
+            delta[good] = np.linalg.solve(ata[good], atb[good][..., None])[..., 0]
+        rw = rodrigues(delta[:, :3])
+        rot = np.einsum("bij,bjk->bik", rw, rot)
+        trans = np.einsum("bij,bj->bi", rw, trans - centre) + centre + delta[:, 3:]
+        residual = np.sqrt(_segment_sum(w * r**2, starts, counts) / np.maximum(wsum, 1e-9))
+    return rot, trans, residual
+
+
+def _segment_sum(values: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Sums of consecutive segments (empty segments give 0)."""
+    out = np.zeros((len(counts),) + values.shape[1:])
+    nz = counts > 0
+    if nz.any():
+        out[nz] = np.add.reduceat(values, starts[nz], axis=0)
+    return out
+
+
+def _segment_median(values: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    out = np.zeros(len(counts))
+    for b, (s, c) in enumerate(zip(starts, counts)):
+        if c:
+            out[b] = np.median(values[s : s + c])
+    return out
+
+
+def register_sequence(
+    templates: Templates,
+    targets: list[tuple[np.ndarray, np.ndarray]],
+    initial: BodyMotion,
+    params: RegistrationParameters,
+    reference: int = 0,
+) -> tuple[BodyMotion, np.ndarray]:
+    """Refine every frame's poses (the reference frame stays the identity).
+
+    Parameters
+    ----------
+    targets : list of (points, normals)
+        Surface voxels and normals of every frame.
+
+    Returns
+    -------
+    motion : BodyMotion
+    residuals : ndarray [T, B]
+    """
+    rot = initial.rotations.copy()
+    trans = initial.translations.copy()
+    res = np.zeros(rot.shape[:2])
+    for t, (pts, nrm) in enumerate(targets):
+        if t == reference:
+            continue
+        rot[t], trans[t], res[t] = register_frame(templates, pts, nrm, rot[t], trans[t], params)
+    return BodyMotion(rot, trans), res

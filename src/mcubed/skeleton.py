@@ -1,0 +1,317 @@
+"""Step 4 of M³: the kinematic skeleton (which bodies connect, and where).
+
+Topology
+    Bodies are connected where they touch. The contact between two bodies is
+    the number of touching voxel pairs summed over a set of frames; the tree is
+    the maximum spanning tree of that contact graph grown from the root body
+    (the largest one), so each body hangs from the neighbour it shares most
+    surface with, whatever order identification found them in.
+
+Joint centres (``joints="motion"``, default)
+    A joint is the one point that stays fixed in both adjacent bodies' frames.
+    With the bodies' poses ``x_t = R_t x + t_t`` (from the reference frame), the
+    reference-frame joint ``j`` solves ``(R_p,t − R_c,t) j = t_c,t − t_p,t`` for all
+    t in the least-squares sense (the symmetric centre-of-rotation estimate of
+    biomechanics), robustly reweighted. Directions the motion does not determine
+    (the axis of a hinge, or everything for bodies that barely move against each
+    other) are taken from the contact centre of the two bodies. The joint is then
+    constant in both bodies, so bone lengths are constant by construction.
+
+Joint centres (``joints="paper"``)
+    As in M³, per frame: points are grown along each ellipsoid's axes from its
+    centre until they enter an ellipsoid of the adjacent body; the joint is the
+    mean of those entry points. Such joints move within the bodies from frame to
+    frame (the paper's "may jump").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .bodies import BodyMotion
+from .fitting import _FORWARD_26
+from .matching import Paths
+
+JOINT_METHODS = ("motion", "paper")
+
+
+@dataclass
+class Skeleton:
+    """A tree of bodies with a joint per body.
+
+    Attributes
+    ----------
+    parents : ndarray [B] int
+        Parent body of each body, -1 for the root.
+    order : list of int
+        Bodies with every parent before its children (the root first).
+    joints : ndarray [B, 3]
+        Reference-frame position (voxel units) of the joint by which each body hangs
+        from its parent; for the root, its centroid.
+    contact : ndarray [B, B]
+        Touching voxel pairs between bodies (summed over the sampled frames).
+    joint_residuals : ndarray [B]
+        RMS of the joint-fit residual (voxels), 0 for the root.
+    """
+
+    parents: np.ndarray
+    order: list[int]
+    joints: np.ndarray
+    contact: np.ndarray
+    joint_residuals: np.ndarray
+
+
+def contact_counts(points: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
+    """Touching voxel pairs between labelled sets (26-connectivity) [n, n].
+
+    Parameters
+    ----------
+    points : ndarray [N, 3] int-valued
+    labels : ndarray [N] int, -1 for points of no set.
+    """
+    out = np.zeros((n, n), dtype=np.int64)
+    keep = labels >= 0
+    ijk = np.asarray(points[keep], dtype=np.int64)
+    lab = labels[keep]
+    if len(ijk) == 0:
+        return out
+    lo = ijk.min(axis=0) - 1
+    ijk = ijk - lo
+    shape = ijk.max(axis=0) + 2
+    grid = np.full(tuple(shape), -1, dtype=np.int64)
+    grid[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = lab
+    for off in _FORWARD_26:
+        nb = ijk + off
+        other = grid[nb[:, 0], nb[:, 1], nb[:, 2]]
+        sel = (other >= 0) & (other != lab)
+        if sel.any():
+            np.add.at(out, (lab[sel], other[sel]), 1)
+    return out + out.T
+
+
+def spanning_tree(contact: np.ndarray, root: int) -> tuple[np.ndarray, list[int]]:
+    """Maximum spanning tree of the contact graph grown from ``root`` (Prim).
+
+    Bodies that touch nothing hang from the root (they still get a joint).
+
+    Returns
+    -------
+    parents : ndarray [B] int
+    order : list of int
+        The order bodies joined the tree (parents before children).
+    """
+    n = contact.shape[0]
+    parents = np.full(n, -1, dtype=np.intp)
+    in_tree = np.zeros(n, dtype=bool)
+    in_tree[root] = True
+    order = [root]
+    while not in_tree.all():
+        sub = np.where(in_tree[:, None] & ~in_tree[None, :], contact, -1)
+        p, c = np.unravel_index(np.argmax(sub), sub.shape)
+        if sub[p, c] <= 0:
+            c = int(np.flatnonzero(~in_tree)[0])
+            p = root
+        parents[c] = p
+        in_tree[c] = True
+        order.append(int(c))
+    return parents, order
+
+
+def contact_centers(points: np.ndarray, labels: np.ndarray, pairs: list[tuple[int, int]]) -> dict:
+    """Mean position of the voxels where each pair of sets touch."""
+    keep = labels >= 0
+    ijk = np.asarray(points[keep], dtype=np.int64)
+    lab = labels[keep]
+    lo = ijk.min(axis=0) - 1
+    rel = ijk - lo
+    shape = rel.max(axis=0) + 2
+    grid = np.full(tuple(shape), -1, dtype=np.int64)
+    grid[rel[:, 0], rel[:, 1], rel[:, 2]] = lab
+    sums: dict[tuple[int, int], list] = {}
+    wanted = {tuple(sorted(p)) for p in pairs}
+    for off in _FORWARD_26:
+        nb = rel + off
+        other = grid[nb[:, 0], nb[:, 1], nb[:, 2]]
+        sel = (other >= 0) & (other != lab)
+        if not sel.any():
+            continue
+        a = np.minimum(lab[sel], other[sel])
+        b = np.maximum(lab[sel], other[sel])
+        mid = ijk[sel] + off / 2.0
+        for pair in wanted:
+            m = (a == pair[0]) & (b == pair[1])
+            if m.any():
+                acc = sums.setdefault(pair, [np.zeros(3), 0])
+                acc[0] += mid[m].sum(axis=0)
+                acc[1] += int(m.sum())
+    return {p: s / n for p, (s, n) in sums.items()}
+
+
+def solve_joint(
+    motion: BodyMotion, parent: int, child: int, prior: np.ndarray,
+    min_ratio: float = 0.02, iterations: int = 3,
+) -> tuple[np.ndarray, float]:
+    """Reference-frame point fixed in both bodies (see module notes).
+
+    Parameters
+    ----------
+    motion : BodyMotion
+    parent, child : int
+    prior : ndarray [3]
+        Position for directions the motion does not determine.
+    min_ratio : float
+        Directions whose information is below this fraction of the best-determined
+        direction's are taken from the prior.
+
+    Returns
+    -------
+    joint : ndarray [3]
+    residual : float
+        RMS distance between the joint as carried by either body (voxels).
+    """
+    a = motion.rotations[:, parent] - motion.rotations[:, child]  # [T, 3, 3]
+    y = motion.translations[:, child] - motion.translations[:, parent]  # [T, 3]
+    w = np.ones(len(a))
+    j = prior.astype(float)
+    for _ in range(iterations):
+        s = np.einsum("t,tki,tkj->ij", w, a, a)
+        rhs = np.einsum("t,tki,tk->i", w, a, y)
+        evals, evecs = np.linalg.eigh(s)
+        top = evals.max()
+        if top <= 1e-9 * max(w.sum(), 1.0):
+            break
+        good = evals > min_ratio * top
+        # Solve in the eigenbasis: determined directions from the data, the rest
+        # from the prior.
+        coef = evecs.T @ prior
+        coef[good] = (evecs[:, good].T @ rhs) / evals[good]
+        j = evecs @ coef
+        r = np.linalg.norm(np.einsum("tij,j->ti", a, j) - y, axis=1)
+        scale = max(float(np.median(r)), 1e-3)
+        w = 1.0 / np.maximum(r, scale)  # Huber-like: frames far off count less
+    r = np.linalg.norm(np.einsum("tij,j->ti", a, j) - y, axis=1)
+    return j, float(np.sqrt(np.mean(r**2)))
+
+
+def build_skeleton(
+    motion: BodyMotion,
+    frame_points: list[np.ndarray],
+    frame_labels: list[np.ndarray],
+    reference_points: np.ndarray,
+    reference_labels: np.ndarray,
+    sizes: np.ndarray,
+) -> Skeleton:
+    """Topology and reference-frame joints of the identified bodies.
+
+    Parameters
+    ----------
+    motion : BodyMotion
+        Poses of the bodies (voxel units).
+    frame_points, frame_labels : list of ndarray
+        Voxels and their body in a few frames, for the contact graph.
+    reference_points, reference_labels : ndarray
+        Voxels and their body in the reference frame (contact centres).
+    sizes : ndarray [B]
+        Voxel count of each body (the largest is the root).
+    """
+    n = len(sizes)
+    contact = np.zeros((n, n), dtype=np.int64)
+    for pts, lab in zip(frame_points, frame_labels):
+        contact += contact_counts(pts, lab, n)
+    root = int(np.argmax(sizes))
+    parents, order = spanning_tree(contact, root)
+    pairs = [(int(parents[c]), c) for c in range(n) if parents[c] >= 0]
+    centres = contact_centers(reference_points, reference_labels, pairs)
+    joints = np.zeros((n, 3))
+    residuals = np.zeros(n)
+    ref = reference_points.astype(float)
+    for b in range(n):
+        m = reference_labels == b
+        centroid = ref[m].mean(axis=0) if m.any() else np.zeros(3)
+        if parents[b] < 0:
+            joints[b] = centroid
+            continue
+        p = int(parents[b])
+        prior = centres.get(tuple(sorted((p, b))))
+        if prior is None:
+            # Not touching in the reference frame: halfway between the bodies.
+            other = ref[reference_labels == p].mean(axis=0)
+            prior = 0.5 * (centroid + other)
+        joints[b], residuals[b] = solve_joint(motion, p, b, np.asarray(prior, float))
+    return Skeleton(parents=parents, order=order, joints=joints, contact=contact,
+                    joint_residuals=residuals)
+
+
+def forward_joint_positions(skeleton: Skeleton, motion: BodyMotion) -> np.ndarray:
+    """Joint positions [T, B, 3] of the rigid skeleton driven by the body rotations.
+
+    The root joint follows the root body; every other joint sits at its fixed
+    offset from its parent joint in the parent body's frame, so bones keep their
+    reference-frame lengths exactly.
+    """
+    t_count = motion.n_frames
+    out = np.zeros((t_count, len(skeleton.parents), 3))
+    for b in skeleton.order:
+        p = skeleton.parents[b]
+        if p < 0:
+            out[:, b] = np.einsum("tij,j->ti", motion.rotations[:, b], skeleton.joints[b]) + motion.translations[:, b]
+        else:
+            offset = skeleton.joints[b] - skeleton.joints[p]
+            out[:, b] = out[:, p] + np.einsum("tij,j->ti", motion.rotations[:, p], offset)
+    return out
+
+
+def paper_joints(paths: Paths, body_of_path: np.ndarray, skeleton: Skeleton,
+                 steps: int = 40) -> np.ndarray:
+    """Per-frame joints by axis growing, as in M³ [T, B, 3] (voxel units).
+
+    For every pair of an ellipsoid of the child body and one of the parent body,
+    points are grown from the ellipsoid's centre along ± each of its axes, out to
+    twice its radius, and the first one inside the other ellipsoid is an entry
+    point (tried both ways). The joint of a frame is the mean of its entry points;
+    where none exists (the bodies' shells do not meet), the midpoint of the two
+    closest centres. The root joint follows the root body's ellipsoids' centroid.
+    """
+    t_count = paths.n_frames
+    n = len(skeleton.parents)
+    out = np.zeros((t_count, n, 3))
+    frac = np.linspace(0.0, 2.0, steps)[1:]
+    for b in range(n):
+        mine = np.flatnonzero(body_of_path == b)
+        if skeleton.parents[b] < 0 or mine.size == 0:
+            if mine.size:
+                w = paths.counts[:, mine].astype(float)
+                out[:, b] = (w[..., None] * paths.centers[:, mine]).sum(1) / np.maximum(w.sum(1), 1)[:, None]
+            continue
+        theirs = np.flatnonzero(body_of_path == skeleton.parents[b])
+        for t in range(t_count):
+            entries = []
+            for src, dst in ((mine, theirs), (theirs, mine)):
+                c = paths.centers[t, src]
+                ax = paths.axes[t, src]
+                r = paths.radii[t, src]
+                # Samples along ± each axis: [n_src, 6, steps, 3]
+                dirs = np.concatenate([ax, -ax], axis=2).transpose(0, 2, 1)  # [n, 6, 3]
+                lengths = np.concatenate([r, r], axis=1)  # [n, 6]
+                pts = c[:, None, None, :] + dirs[:, :, None, :] * (lengths[:, :, None, None] * frac[None, None, :, None])
+                flat = pts.reshape(-1, 3)
+                d = flat[:, None, :] - paths.centers[t, dst][None]
+                local = np.einsum("nkj,kji->nki", d, paths.axes[t, dst]) / paths.radii[t, dst][None]
+                inside = (np.einsum("nki,nki->nk", local, local) <= 1.0).any(axis=1)
+                inside = inside.reshape(pts.shape[:3])
+                hit = inside.any(axis=2)
+                first = np.argmax(inside, axis=2)
+                sel = np.nonzero(hit)
+                if sel[0].size:
+                    entries.append(pts[sel[0], sel[1], first[sel]])
+            if entries:
+                out[t, b] = np.concatenate(entries).mean(axis=0)
+            else:
+                cm = paths.centers[t, mine]
+                ct = paths.centers[t, theirs]
+                dd = np.linalg.norm(cm[:, None] - ct[None], axis=2)
+                i, k = np.unravel_index(np.argmin(dd), dd.shape)
+                out[t, b] = 0.5 * (cm[i] + ct[k])
+    return out

@@ -1,0 +1,157 @@
+"""Surface voxels of an occupancy volume.
+
+M³ fits its ellipsoidal shells to the surface of the subject; volumes may be solid
+or surface-only, so the surface is taken as the occupied voxels with at least one
+empty face neighbour (6-connectivity), which is the whole volume for a shell input.
+All work happens on the bounding box of the occupied voxels, so cost follows the
+subject, not the grid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+
+@dataclass
+class FrameVoxels:
+    """The occupied voxels of one frame, cropped to their bounding box.
+
+    Attributes
+    ----------
+    lo : ndarray [3] int
+        Voxel index of the crop's first corner in the full grid.
+    crop : ndarray [X', Y', Z'] bool
+        Occupancy inside the crop.
+    occupied : ndarray [M, 3] int16
+        Indices (full grid) of every occupied voxel, in `numpy.flatnonzero` order of
+        the full volume.
+    surface : ndarray [M] bool
+        Which occupied voxels are surface voxels.
+    """
+
+    lo: np.ndarray
+    crop: np.ndarray
+    occupied: np.ndarray
+    surface: np.ndarray
+
+    @property
+    def surface_points(self) -> np.ndarray:
+        """Surface voxel indices as float [S, 3]."""
+        return self.occupied[self.surface].astype(float)
+
+    @property
+    def n_occupied(self) -> int:
+        return int(self.occupied.shape[0])
+
+    def surface_normals(self, sigma: float = 1.0) -> np.ndarray:
+        """Outward unit normals [S, 3] of the surface voxels (in `occupied` order).
+
+        The normal is minus the gradient of the occupancy smoothed by a Gaussian of
+        ``sigma`` voxels, by central differences at each surface voxel; smoothing
+        first turns the staircase of a voxel surface into the direction of the
+        surface it samples.
+        """
+        pad = 3
+        vol = np.pad(self.crop.astype(np.float32), pad)
+        smooth = ndimage.gaussian_filter(vol, sigma, truncate=2.5)
+        ijk = self.occupied[self.surface].astype(np.int64) - self.lo + pad
+        i, j, k = ijk.T
+        grad = np.stack([
+            smooth[i + 1, j, k] - smooth[i - 1, j, k],
+            smooth[i, j + 1, k] - smooth[i, j - 1, k],
+            smooth[i, j, k + 1] - smooth[i, j, k - 1],
+        ], axis=1)
+        norm = np.linalg.norm(grad, axis=1, keepdims=True)
+        return np.where(norm > 1e-6, -grad / np.maximum(norm, 1e-6), 0.0).astype(np.float32)
+
+    def sample(self, interior_share: float = 0.5) -> "VoxelSample":
+        """A weighted subset of the voxels for fitting and tracking.
+
+        Every surface voxel is kept (the fitting error D is measured on them); the
+        interior, which only contributes to the moments, is taken on a lattice of
+        stride s (each kept voxel standing for s³) with s the smallest stride that
+        keeps at most ``interior_share`` interior samples per surface voxel. The
+        number of points, and the cost of what follows, then grows with the
+        subject's surface rather than its volume, at any voxel size.
+        """
+        surface = self.surface
+        n_surf = int(surface.sum())
+        n_int = self.n_occupied - n_surf
+        stride = 1
+        while n_int / stride**3 > interior_share * max(n_surf, 1):
+            stride += 1
+        if stride == 1:
+            index = np.arange(self.n_occupied)
+        else:
+            on_lattice = np.all(self.occupied % stride == 0, axis=1)
+            index = np.flatnonzero(surface | on_lattice)
+        weights = np.where(surface[index], 1.0, float(stride**3))
+        return VoxelSample(
+            index=index,
+            points=self.occupied[index].astype(float),
+            surface=surface[index],
+            weights=weights,
+            stride=stride,
+        )
+
+
+@dataclass
+class VoxelSample:
+    """A weighted subset of a frame's occupied voxels (see `FrameVoxels.sample`).
+
+    Attributes
+    ----------
+    index : ndarray [S] int
+        Rows of `FrameVoxels.occupied` taken.
+    points : ndarray [S, 3] float
+        Their voxel coordinates.
+    surface : ndarray [S] bool
+    weights : ndarray [S] float
+        Voxels each sample stands for.
+    stride : int
+        Interior lattice stride.
+    """
+
+    index: np.ndarray
+    points: np.ndarray
+    surface: np.ndarray
+    weights: np.ndarray
+    stride: int
+
+
+def _bounds(volume: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Inclusive-exclusive bounding box of the occupied voxels, or None if empty."""
+    # Reduce along x first on a flat view: one pass over the data instead of three.
+    yz = volume.any(axis=0)
+    if not yz.any():
+        return None
+    ys = np.flatnonzero(yz.any(axis=1))
+    zs = np.flatnonzero(yz.any(axis=0))
+    slab = volume[:, ys[0] : ys[-1] + 1, zs[0] : zs[-1] + 1]
+    xs = np.flatnonzero(slab.any(axis=(1, 2)))
+    lo = np.array([xs[0], ys[0], zs[0]])
+    hi = np.array([xs[-1], ys[-1], zs[-1]]) + 1
+    return lo, hi
+
+
+def frame_voxels(volume: np.ndarray) -> FrameVoxels:
+    """Occupied and surface voxels of a bool volume [X, Y, Z].
+
+    Returns an empty `FrameVoxels` (no occupied voxel) for an empty volume.
+    """
+    b = _bounds(volume)
+    if b is None:
+        return FrameVoxels(np.zeros(3, int), np.zeros((0, 0, 0), bool),
+                           np.zeros((0, 3), np.int16), np.zeros(0, bool))
+    lo, hi = b
+    crop = volume[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
+    # Pad so that voxels on the crop's border see the empty outside.
+    padded = np.pad(crop, 1)
+    interior = ndimage.binary_erosion(padded)[1:-1, 1:-1, 1:-1]
+    idx = np.nonzero(crop)
+    surface = ~interior[idx]
+    occupied = np.stack(idx, axis=1).astype(np.int16) + lo.astype(np.int16)
+    return FrameVoxels(lo=lo, crop=crop, occupied=occupied, surface=surface)
