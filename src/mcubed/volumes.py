@@ -275,8 +275,7 @@ def _npz_member_header(path: Path, key: str) -> tuple[tuple[int, ...], np.dtype]
     """Shape and dtype of an array in an npz, read from its header only."""
     try:
         with zipfile.ZipFile(path) as zf, zf.open(key + ".npy") as fh:
-            version = np.lib.format.read_magic(fh)
-            shape, _, dtype = np.lib.format._read_array_header(fh, version)  # noqa: SLF001
+            shape, dtype, _ = _read_npy_header(fh)
     except Exception as exc:
         raise InputError(path, f"cannot read the header of '{key}' ({_reason(exc)})") from None
     return tuple(shape), dtype
@@ -301,9 +300,7 @@ def _open_folder(path: Path) -> VolumeSequence:
     for f in files:
         try:
             with open(f, "rb") as fh:
-                version = np.lib.format.read_magic(fh)
-                fshape, _, dtype = np.lib.format._read_array_header(fh, version)  # noqa: SLF001
-                header_end = fh.tell()
+                fshape, dtype, header_end = _read_npy_header(fh)
         except Exception as exc:
             raise InputError(f, f"not a readable .npy volume ({_reason(exc)})") from None
         _check_dtype(dtype, f)
@@ -339,6 +336,16 @@ def save_volumes(path: str | Path, occupancy: np.ndarray, grid: Grid) -> None:
         fps=np.float64(grid.fps),
         up=np.int64(grid.up),
     )
+
+
+def _read_npy_header(fh) -> tuple[tuple[int, ...], np.dtype, int]:
+    """Shape, dtype and data offset of an open ``.npy`` stream, from its header."""
+    version = np.lib.format.read_magic(fh)
+    if version == (1, 0):
+        shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+    else:
+        shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+    return tuple(shape), dtype, fh.tell()
 
 
 def _check_dtype(dtype: np.dtype, source) -> None:

@@ -1,0 +1,28 @@
+"""Synthetic studio: articulated subjects, their voxel volumes and ground truth.
+
+`subjects` builds procedural humans, quadrupeds and robot arms from capsules,
+round cones and ellipsoids; `voxelize` turns posed models and triangle meshes
+into solid occupancy grids; `render` writes a sequence as the pipeline's input
+(``volumes.npz``) plus its ground truth (``ground_truth.npz``); `mesh` does the
+same for animated meshes; `bvh_body` dresses a BVH motion in capsules.
+"""
+
+from .model import ArticulatedModel, Primitive, SyntheticSequence
+from .render import render_sequence, write_sequence
+from .subjects import SUBJECTS, human, quadruped, robot_arm
+from .voxelize import fit_grid, voxelize_mesh, voxelize_model
+
+__all__ = [
+    "SUBJECTS",
+    "ArticulatedModel",
+    "Primitive",
+    "SyntheticSequence",
+    "fit_grid",
+    "human",
+    "quadruped",
+    "render_sequence",
+    "robot_arm",
+    "voxelize_mesh",
+    "voxelize_model",
+    "write_sequence",
+]
