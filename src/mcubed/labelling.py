@@ -14,8 +14,9 @@ Frame labels
     A voxel of frame t belongs to body b when b's inverse pose carries it onto a
     reference voxel of b. Where several bodies claim a voxel (they overlap in
     frame t, e.g. behind a bent knee), the one it lies deepest in wins; a voxel no
-    body claims (the subject's shape changed, or a phantom volume) takes the body
-    of its nearest claimed voxel.
+    body claims (the subject's shape changed, or a phantom volume) goes to the
+    body whose reference voxels its inverse pose brings it nearest to. Both are
+    one rule: the largest signed depth, looked up in a distance field per body.
 """
 
 from __future__ import annotations
@@ -30,60 +31,73 @@ from .bodies import BodyMotion
 
 
 @dataclass
-class ReferenceLabels:
-    """Body labels of the reference frame on a dense crop.
+class BodyField:
+    """Signed depth of one body's reference voxels on its bounding box.
 
-    Attributes
-    ----------
-    lo : ndarray [3] int
-        Voxel index of the crop's first corner.
-    labels : ndarray [X', Y', Z'] int16
-        Body of each voxel, -1 where empty.
-    depth : ndarray [X', Y', Z'] float32
-        Distance (voxels) from each labelled voxel to the nearest voxel of another
-        body or of empty space.
-    n_bodies : int
+    ``values`` is the distance (voxels) to the nearest voxel outside the body
+    for voxels of the body, and minus the distance to the nearest voxel of the
+    body for the others, on the body's bounding box grown by a margin.
     """
 
     lo: np.ndarray
-    labels: np.ndarray
-    depth: np.ndarray
+    values: np.ndarray
+
+
+@dataclass
+class ReferenceLabels:
+    """Body labels of the reference frame, as a signed depth field per body.
+
+    Attributes
+    ----------
+    fields : list of BodyField
+    n_bodies : int
+    """
+
+    fields: list[BodyField]
     n_bodies: int
 
     @classmethod
-    def from_points(cls, occupied: np.ndarray, labels: np.ndarray, n_bodies: int) -> "ReferenceLabels":
+    def from_points(cls, occupied: np.ndarray, labels: np.ndarray, n_bodies: int,
+                    margin: int = 6) -> "ReferenceLabels":
+        """Fields of the bodies whose reference voxels ``occupied`` carry ``labels``."""
         occupied = np.asarray(occupied, dtype=np.int64)
-        lo = occupied.min(axis=0) - 2
-        shape = tuple(occupied.max(axis=0) - lo + 3)
-        vol = np.full(shape, -1, dtype=np.int16)
-        rel = occupied - lo
-        vol[rel[:, 0], rel[:, 1], rel[:, 2]] = labels
-        return cls(lo=lo, labels=vol, depth=_depth(vol, n_bodies), n_bodies=n_bodies)
+        fields = []
+        for b in range(n_bodies):
+            pts = occupied[labels == b]
+            if len(pts) == 0:
+                fields.append(BodyField(np.zeros(3, np.int64), np.full((1, 1, 1), -np.inf, np.float32)))
+                continue
+            lo = pts.min(axis=0) - margin
+            shape = tuple(pts.max(axis=0) - lo + margin + 1)
+            mask = np.zeros(shape, bool)
+            rel = pts - lo
+            mask[rel[:, 0], rel[:, 1], rel[:, 2]] = True
+            inside = ndimage.distance_transform_edt(mask)
+            outside = ndimage.distance_transform_edt(~mask)
+            fields.append(BodyField(lo, np.where(mask, inside, -outside).astype(np.float32)))
+        return cls(fields=fields, n_bodies=n_bodies)
 
-    def lookup(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Label and depth at (fractional) voxel positions, -1 / 0 outside the crop."""
-        idx = np.rint(points).astype(np.int64) - self.lo
-        inside = np.all((idx >= 0) & (idx < np.array(self.labels.shape)), axis=1)
-        lab = np.full(len(points), -1, dtype=np.int16)
-        dep = np.zeros(len(points), dtype=np.float32)
+    def depth(self, b: int, points: np.ndarray) -> np.ndarray:
+        """Signed depth of (fractional) voxel positions in body ``b``'s reference
+        voxels; ``-inf`` outside its field."""
+        f = self.fields[b]
+        idx = np.rint(points).astype(np.int64) - f.lo
+        inside = np.all((idx >= 0) & (idx < np.array(f.values.shape)), axis=1)
+        out = np.full(len(points), -np.inf, dtype=np.float32)
         i = idx[inside]
-        lab[inside] = self.labels[i[:, 0], i[:, 1], i[:, 2]]
-        dep[inside] = self.depth[i[:, 0], i[:, 1], i[:, 2]]
-        return lab, dep
+        out[inside] = f.values[i[:, 0], i[:, 1], i[:, 2]]
+        return out
 
-
-def _depth(vol: np.ndarray, n_bodies: int) -> np.ndarray:
-    depth = np.zeros(vol.shape, dtype=np.float32)
-    for b in range(n_bodies):
-        mask = vol == b
-        if not mask.any():
-            continue
-        sl = ndimage.find_objects(mask.astype(np.int8))[0]
-        sl = tuple(slice(max(s.start - 1, 0), s.stop + 1) for s in sl)
-        sub = mask[sl]
-        d = ndimage.distance_transform_edt(sub).astype(np.float32)
-        depth[sl][sub] = d[sub]
-    return depth
+    def lookup(self, points: np.ndarray) -> np.ndarray:
+        """Body each reference-frame position lies deepest in (or nearest to)."""
+        best = np.full(len(points), -1, dtype=np.int16)
+        score = np.full(len(points), -np.inf, dtype=np.float32)
+        for b in range(self.n_bodies):
+            d = self.depth(b, points)
+            better = d > score
+            best[better] = b
+            score[better] = d[better]
+        return best
 
 
 def nearest_labels(points: np.ndarray, sample_points: np.ndarray, sample_labels: np.ndarray) -> np.ndarray:
@@ -125,16 +139,12 @@ def refine_reference_labels(
     -------
     ndarray [M] int
     """
-    ref = ReferenceLabels.from_points(occupied, labels, n_bodies)
-    rel = np.asarray(occupied, dtype=np.int64) - ref.lo
-    ball = ndimage.generate_binary_structure(3, 1)
-    iterations = max(1, int(round(reach)))
+    ref = ReferenceLabels.from_points(occupied, labels, n_bodies, margin=int(np.ceil(reach)) + 1)
     x = occupied.astype(float)
     score = np.full((len(x), n_bodies), -np.inf)
     for b in range(n_bodies):
-        near = ndimage.binary_dilation(ref.labels == b, ball, iterations=iterations)
-        cand = near[rel[:, 0], rel[:, 1], rel[:, 2]]
-        if not cand.any():
+        cand = np.flatnonzero(ref.depth(b, x) >= -reach)
+        if cand.size == 0:
             continue
         pts = x[cand]
         inside = np.zeros(len(pts))
@@ -154,7 +164,8 @@ def refine_reference_labels(
 
 
 def label_frame(occupied: np.ndarray, ref: ReferenceLabels, motion: BodyMotion, t: int) -> np.ndarray:
-    """Body of every occupied voxel of frame ``t`` (see module notes).
+    """Body of every occupied voxel of frame ``t``: the body whose inverse pose
+    carries it deepest into (or nearest to) that body's reference voxels.
 
     Parameters
     ----------
@@ -168,16 +179,21 @@ def label_frame(occupied: np.ndarray, ref: ReferenceLabels, motion: BodyMotion, 
     -------
     ndarray [M] int16
     """
-    x = occupied.astype(float)
-    best = np.full(len(x), -1, dtype=np.int16)
-    best_depth = np.full(len(x), -np.inf, dtype=np.float32)
-    for b in range(ref.n_bodies):
-        back = (x - motion.translations[t, b]) @ motion.rotations[t, b]  # R^T (x - t)
-        lab, dep = ref.lookup(back)
-        claim = (lab == b) & (dep > best_depth)
-        best[claim] = b
-        best_depth[claim] = dep[claim]
-    missing = best < 0
-    if missing.any() and (~missing).any():
-        best[missing] = nearest_labels(x[missing], x[~missing], best[~missing])
+    x = np.asarray(occupied, dtype=float)
+    best = np.zeros(len(x), dtype=np.int16)
+    score = np.full(len(x), -np.inf, dtype=np.float32)
+    for b, f in enumerate(ref.fields):
+        r, tr = motion.rotations[t, b], motion.translations[t, b]
+        # Only voxels inside the body's field, carried to frame t, can score.
+        corners = f.lo + np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) * (
+            np.array(f.values.shape) - 1)
+        moved = corners @ r.T + tr
+        lo, hi = moved.min(axis=0) - 1, moved.max(axis=0) + 1
+        sel = np.flatnonzero(np.all((x >= lo) & (x <= hi), axis=1))
+        if sel.size == 0:
+            continue
+        d = ref.depth(b, (x[sel] - tr) @ r)  # R^T (x - t)
+        better = d > score[sel]
+        best[sel[better]] = b
+        score[sel[better]] = d[better]
     return best

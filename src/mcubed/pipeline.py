@@ -34,8 +34,9 @@ from .errors import InputError, ParameterError
 from .fitting import FitParameters, Thresholds, adjacency, merge_stage, split_stage
 from .identification import GROUPINGS, IDENTIFICATION_CURVES, IdentifyParameters, identify_bodies
 from .matching import MATCHING_METHODS, MatchParameters, Paths, match_frame_paper, predict, track_frame
-from .labelling import ReferenceLabels, label_frame, nearest_labels, refine_reference_labels
+from .labelling import ReferenceLabels, label_frame, nearest_labels
 from .progress import progress
+from .refinement import RefineParameters, merge_and_prune, refine_bodies
 from .registration import RegistrationParameters, Templates, register_sequence
 from .skeleton import JOINT_METHODS, Skeleton, build_skeleton, forward_joint_positions, paper_joints
 from .surface import frame_voxels
@@ -52,6 +53,8 @@ class Parameters:
     match : MatchParameters
     identify : IdentifyParameters
     registration : RegistrationParameters
+    refine : RefineParameters
+        The search for bodies identification missed (`mcubed.refinement`).
     joints : str
         ``"motion"`` (default) or ``"paper"`` (see `mcubed.skeleton`).
     iterative : bool
@@ -67,6 +70,7 @@ class Parameters:
     match: MatchParameters = field(default_factory=MatchParameters)
     identify: IdentifyParameters = field(default_factory=IdentifyParameters)
     registration: RegistrationParameters = field(default_factory=RegistrationParameters)
+    refine: RefineParameters = field(default_factory=RefineParameters)
     joints: str = "motion"
     iterative: bool = True
     max_depth: int = 4
@@ -94,7 +98,6 @@ class Samples:
     points: list[np.ndarray]  # [S_t, 3] float voxel coordinates
     surface: list[np.ndarray]  # [S_t] bool
     weights: list[np.ndarray]  # [S_t] float
-    normals: list[np.ndarray]  # [S_t, 3] float32, outward, zero off the surface
 
     @property
     def n_frames(self) -> int:
@@ -103,8 +106,7 @@ class Samples:
     def subset(self, masks: list[np.ndarray]) -> "Samples":
         return Samples([p[m] for p, m in zip(self.points, masks)],
                        [s[m] for s, m in zip(self.surface, masks)],
-                       [w[m] for w, m in zip(self.weights, masks)],
-                       [n[m] for n, m in zip(self.normals, masks)])
+                       [w[m] for w, m in zip(self.weights, masks)])
 
 
 @dataclass
@@ -198,25 +200,32 @@ class _Timer:
         return now
 
 
-def sample_sequence(volumes: VolumeSequence, timer: _Timer, show: bool) -> tuple[Samples, list[int]]:
-    """Read every frame once and keep its weighted voxel sample."""
-    pts, surf, wts, nrm, n_occ = [], [], [], [], []
+def sample_sequence(volumes: VolumeSequence, timer: _Timer, show: bool):
+    """Read every frame once and keep its weighted voxel sample.
+
+    Returns
+    -------
+    samples : Samples
+    n_occupied : list of int
+        Occupied voxels per frame.
+    normals0 : ndarray [S, 3]
+        Outward normals of the first frame's surface voxels (for the templates).
+    """
+    pts, surf, wts, n_occ = [], [], [], []
     start = time.perf_counter()
     for t in progress(range(volumes.n_frames), "surface", show):
         fv = frame_voxels(volumes.frame(t))
         if fv.n_occupied == 0:
             raise InputError(volumes.frame_source(t), f"frame {t} is empty (no occupied voxel)")
         s = fv.sample()
-        normals = np.zeros((len(s.points), 3), np.float32)
-        # Sample rows are in occupied order, so the surface ones are in surface order.
-        normals[s.surface] = fv.surface_normals()
         pts.append(s.points)
         surf.append(s.surface)
         wts.append(s.weights)
-        nrm.append(normals)
         n_occ.append(fv.n_occupied)
+        if t == 0:
+            normals0 = fv.surface_normals()
     timer.add("surface", start)
-    return Samples(pts, surf, wts, nrm), n_occ
+    return Samples(pts, surf, wts), n_occ, normals0
 
 
 def run_pass(samples: Samples, params: Parameters, timer: _Timer, depth: int, show: bool) -> PassResult:
@@ -359,7 +368,7 @@ def run(
     params = params or Parameters()
     params.validate()
     timer = _Timer()
-    samples, n_occupied = sample_sequence(volumes, timer, show_progress)
+    samples, n_occupied, normals0 = sample_sequence(volumes, timer, show_progress)
     t_count = samples.n_frames
 
     passes, found = discover_bodies(samples, params, timer, show_progress)
@@ -388,30 +397,37 @@ def run(
     start = timer.add("skeleton", start)
 
     # Exact body motion: register each body's reference voxels to every frame,
-    # correct the reference labels with that motion, and register again.
+    # correct the reference labels with that motion, look for parts the
+    # identification missed, and register again.
     reg = params.registration
-    targets = [(p[s], n[s]) for p, s, n in zip(samples.points, samples.surface, samples.normals)]
-    s0 = samples.surface[0]
-    ref_occupied = frame_voxels(volumes.frame(0)).occupied
+    targets = [p[s] for p, s in zip(samples.points, samples.surface)]
+    ref_voxels = frame_voxels(volumes.frame(0))
+    ref_occupied = ref_voxels.occupied
+    ref_surface = ref_occupied[ref_voxels.surface].astype(float)
     ref_labels = nearest_labels(ref_occupied.astype(float), samples.points[0], sample_labels[0])
-    templates = Templates.from_labels(samples.points[0][s0], samples.normals[0][s0], sample_labels[0][s0],
+    templates = Templates.from_labels(ref_surface, normals0, ref_labels[ref_voxels.surface],
                                       n_bodies, reg.max_template_points)
     motion, _ = register_sequence(templates, targets, motion, reg)
     probe = np.unique(np.linspace(0, t_count - 1, min(t_count, 24)).round().astype(int))
+    probe = [int(t) for t in probe if t != 0]
     crops = {}
-    for t in probe[probe != 0]:
-        fv = frame_voxels(volumes.frame(int(t)))
-        crops[int(t)] = (fv.lo, fv.crop)
-    ref_labels = refine_reference_labels(ref_occupied, ref_labels, motion, crops, n_bodies)
+    for t in probe:
+        fv = frame_voxels(volumes.frame(t))
+        crops[t] = (fv.lo, fv.crop)
+    ref_labels, motion = refine_bodies(ref_occupied, ref_voxels.surface, normals0, ref_labels, motion,
+                                       targets, crops, reg, params.refine)
+    ref_labels, motion, mapping = merge_and_prune(ref_occupied, ref_labels, motion, params.refine)
+    n_bodies = motion.rotations.shape[1]
+    body_of_path = mapping[np.minimum(body_of_path, len(mapping) - 1)]
     reference = ReferenceLabels.from_points(ref_occupied, ref_labels, n_bodies)
-    templates = Templates.from_labels(samples.points[0][s0], samples.normals[0][s0],
-                                      reference.lookup(samples.points[0][s0])[0], n_bodies,
+    templates = Templates.from_labels(ref_surface, normals0, ref_labels[ref_voxels.surface], n_bodies,
                                       reg.max_template_points)
-    motion, residuals = register_sequence(templates, targets, motion, reg)
+    motion, residuals = register_sequence(templates, targets, motion, reg,
+                                          iterations=reg.refine_iterations)
     start = timer.add("registration", start)
 
     sizes = np.bincount(ref_labels, minlength=n_bodies)
-    contact_frames = [int(t) for t in probe[:: max(1, len(probe) // 8)]]
+    contact_frames = [0] + probe[:: max(1, len(probe) // 8)]
     skeleton = build_skeleton(
         motion,
         [samples.points[t] for t in contact_frames],

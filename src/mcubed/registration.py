@@ -16,7 +16,7 @@ registered in any order or in parallel with the same result.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -31,27 +31,27 @@ class RegistrationParameters:
     Attributes
     ----------
     iterations : int
-        ICP iterations per frame.
+        ICP iterations per frame from the ellipsoid poses.
+    refine_iterations : int
+        Iterations of the second registration, after the reference labels were
+        corrected (it starts from the first one's result).
     max_template_points : int
         Surface voxels per body template (evenly thinned beyond that).
     trim_factor : float
         Correspondences farther than this many median distances are dropped.
     min_trim_voxels : float
         ... but never those closer than this (voxels).
-    min_normal_dot : float
-        Correspondences whose normals disagree more than this are dropped (the
-        other side of a limb, a neighbouring part's facing surface).
     damping : float
         Tikhonov damping of the 6×6 point-to-plane system, relative to its mean
         eigenvalue: motions the surface does not constrain (the spin of a
         cylinder, a slide along it) stay where the starting pose put them.
     """
 
-    iterations: int = 5
-    max_template_points: int = 400
+    iterations: int = 4
+    refine_iterations: int = 2
+    max_template_points: int = 250
     trim_factor: float = 2.5
     min_trim_voxels: float = 1.5
-    min_normal_dot: float = 0.3
     damping: float = 1e-3
 
 
@@ -106,18 +106,20 @@ def rodrigues(omega: np.ndarray) -> np.ndarray:
 def register_frame(
     templates: Templates,
     target: np.ndarray,
-    target_normals: np.ndarray,
     rotations: np.ndarray,
     translations: np.ndarray,
     params: RegistrationParameters,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Refine all bodies' poses in one frame by point-to-plane ICP.
 
+    The planes are the template's own (its normals carried by the current pose),
+    so frames need no normals of their own.
+
     Parameters
     ----------
     templates : Templates
-    target, target_normals : ndarray [M, 3]
-        The frame's surface voxels and their outward normals.
+    target : ndarray [M, 3]
+        The frame's surface voxels.
     rotations, translations : ndarray [B, 3, 3], [B, 3]
         Starting poses.
     params : RegistrationParameters
@@ -145,10 +147,9 @@ def register_frame(
         xn = np.einsum("nij,nj->ni", rot[body], pn)
         dist, idx = tree.query(x, k=1)
         y = target[idx]
-        n = target_normals[idx]
+        n = xn
         med = _segment_median(dist, starts, counts)
-        keep = (dist <= np.maximum(params.trim_factor * med, params.min_trim_voxels)[body]) & (
-            np.einsum("ni,ni->n", xn, n) >= params.min_normal_dot)
+        keep = dist <= np.maximum(params.trim_factor * med, params.min_trim_voxels)[body]
         w = keep.astype(float)
         wsum = _segment_sum(w, starts, counts)
         centre = _segment_sum(w[:, None] * x, starts, counts) / np.maximum(wsum, 1e-9)[:, None]
@@ -190,28 +191,31 @@ def _segment_median(values: np.ndarray, starts: np.ndarray, counts: np.ndarray) 
 
 def register_sequence(
     templates: Templates,
-    targets: list[tuple[np.ndarray, np.ndarray]],
+    targets: list[np.ndarray],
     initial: BodyMotion,
     params: RegistrationParameters,
     reference: int = 0,
+    iterations: int | None = None,
 ) -> tuple[BodyMotion, np.ndarray]:
     """Refine every frame's poses (the reference frame stays the identity).
 
     Parameters
     ----------
-    targets : list of (points, normals)
-        Surface voxels and normals of every frame.
+    targets : list of ndarray
+        Surface voxels of every frame.
 
     Returns
     -------
     motion : BodyMotion
     residuals : ndarray [T, B]
     """
+    if iterations is not None:
+        params = replace(params, iterations=iterations)
     rot = initial.rotations.copy()
     trans = initial.translations.copy()
     res = np.zeros(rot.shape[:2])
-    for t, (pts, nrm) in enumerate(targets):
+    for t, pts in enumerate(targets):
         if t == reference:
             continue
-        rot[t], trans[t], res[t] = register_frame(templates, pts, nrm, rot[t], trans[t], params)
+        rot[t], trans[t], res[t] = register_frame(templates, pts, rot[t], trans[t], params)
     return BodyMotion(rot, trans), res

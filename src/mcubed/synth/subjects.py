@@ -344,26 +344,31 @@ def _quadruped_motion(model: ArticulatedModel, w: _Waves) -> tuple[np.ndarray, n
 def _robot_model() -> ArticulatedModel:
     b = _Builder("robot_arm", up=2)
     base = b.body("base", "base", None, [0.0, 0.0, 0.0])
-    b.ellipsoid(base, [0.0, 0.0, 0.04], [0.22, 0.22, 0.045])  # floor plate
+    # An oblong floor plate: a base of revolution would let the turntable's yaw
+    # pass for a yaw of the whole arm.
+    b.ellipsoid(base, [0.0, 0.0, 0.04], [0.26, 0.16, 0.045])
     b.capsule(base, [0.0, 0.0, 0.12], [0.0, 0.0, 0.18], 0.11)
+    # The shoulder sits off the waist axis, as on most industrial arms, so the
+    # turntable's yaw shows in its shape (a symmetric turntable could spin unseen).
+    ox = 0.12
     turn = b.body("turntable", "waist", "base", [0.0, 0.0, 0.22])
-    b.capsule(turn, [0.0, 0.0, 0.21], [0.0, 0.0, 0.30], 0.12)
-    b.ellipsoid(turn, [0.0, -0.02, 0.36], [0.14, 0.12, 0.09])  # shoulder housing
-    b.capsule(turn, [-0.11, 0.0, 0.42], [0.11, 0.0, 0.42], 0.075)
-    upper = b.body("upper_arm", "shoulder", "turntable", [0.0, 0.0, 0.42])
-    b.capsule(upper, [0.0, 0.0, 0.42], [0.0, 0.0, 0.92], 0.07, 0.06)
-    b.ellipsoid(upper, [0.0, 0.0, 0.67], [0.055, 0.09, 0.24])  # flat side plates
-    fore = b.body("forearm", "elbow", "upper_arm", [0.0, 0.0, 0.92])
-    b.capsule(fore, [-0.08, 0.0, 0.92], [0.08, 0.0, 0.92], 0.07)  # elbow housing
-    b.capsule(fore, [0.0, -0.10, 0.92], [0.0, 0.42, 0.92], 0.06, 0.045)  # with counterweight
-    wrist = b.body("wrist", "wrist", "forearm", [0.0, 0.42, 0.92])
-    b.capsule(wrist, [-0.05, 0.42, 0.92], [0.05, 0.42, 0.92], 0.045)
-    b.capsule(wrist, [0.0, 0.42, 0.92], [0.0, 0.52, 0.92], 0.038)
-    hand = b.body("hand", "flange", "wrist", [0.0, 0.53, 0.92])
-    b.ellipsoid(hand, [0.0, 0.545, 0.92], [0.06, 0.02, 0.06])  # flange disc
-    b.ellipsoid(hand, [0.0, 0.58, 0.92], [0.075, 0.025, 0.03])  # gripper palm
+    b.capsule(turn, [0.0, 0.0, 0.21], [0.0, 0.0, 0.28], 0.12)
+    b.ellipsoid(turn, [0.5 * ox, 0.0, 0.34], [0.17, 0.11, 0.08])  # shoulder housing
+    b.capsule(turn, [ox - 0.07, 0.0, 0.42], [ox + 0.09, 0.0, 0.42], 0.075)
+    upper = b.body("upper_arm", "shoulder", "turntable", [ox, 0.0, 0.42])
+    b.capsule(upper, [ox, 0.0, 0.42], [ox, 0.0, 0.92], 0.07, 0.06)
+    b.ellipsoid(upper, [ox, 0.0, 0.67], [0.055, 0.09, 0.24])  # flat side plates
+    fore = b.body("forearm", "elbow", "upper_arm", [ox, 0.0, 0.92])
+    b.capsule(fore, [ox - 0.08, 0.0, 0.92], [ox + 0.08, 0.0, 0.92], 0.07)  # elbow housing
+    b.capsule(fore, [ox, -0.10, 0.92], [ox, 0.42, 0.92], 0.06, 0.045)  # with counterweight
+    wrist = b.body("wrist", "wrist", "forearm", [ox, 0.42, 0.92])
+    b.capsule(wrist, [ox - 0.05, 0.42, 0.92], [ox + 0.05, 0.42, 0.92], 0.045)
+    b.capsule(wrist, [ox, 0.42, 0.92], [ox, 0.52, 0.92], 0.038)
+    hand = b.body("hand", "flange", "wrist", [ox, 0.53, 0.92])
+    b.ellipsoid(hand, [ox, 0.545, 0.92], [0.06, 0.02, 0.06])  # flange disc
+    b.ellipsoid(hand, [ox, 0.58, 0.92], [0.075, 0.025, 0.03])  # gripper palm
     for sx in (-1.0, 1.0):  # two fingers make the roll visible
-        b.capsule(hand, [0.05 * sx, 0.59, 0.92], [0.045 * sx, 0.68, 0.92], 0.016, 0.012)
+        b.capsule(hand, [ox + 0.05 * sx, 0.59, 0.92], [ox + 0.045 * sx, 0.68, 0.92], 0.016, 0.012)
     return b.build()
 
 

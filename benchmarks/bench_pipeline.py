@@ -1,0 +1,115 @@
+"""Accuracy and speed of the pipeline on the built-in subjects.
+
+Renders each procedural subject at each resolution (solid volumes), runs the
+pipeline with its default parameters, scores it against the ground truth and
+prints the figures with the time per stage, beside the paper's Table 1.
+
+Usage::
+
+    python benchmarks/bench_pipeline.py                      # all subjects, 64³ 128³ 256³
+    python benchmarks/bench_pipeline.py --subjects human --resolutions 128
+    python benchmarks/bench_pipeline.py --json results.json
+
+Times are wall-clock seconds of this process on this machine; the rendering of
+the volumes is not counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from mcubed.evaluate import evaluate
+from mcubed.export import motion_arrays
+from mcubed.pipeline import Parameters, run
+from mcubed.synth.render import render_sequence
+from mcubed.synth.subjects import SUBJECTS
+from mcubed.volumes import VolumeSequence
+
+PAPER_TABLE_1 = (
+    "M³ paper, Table 1 (its hardware, 2004): split 6.5 s/frame, merge 13 s on frame 1, "
+    "identification 51 s for 220 frames, skeleton 0.5 s/frame (about 7 s per frame in all)."
+)
+STAGES = ("surface", "split", "merge", "matching", "identification", "registration",
+          "skeleton", "labelling")
+
+
+def bench(subject: str, resolution: int, frames: int, params: Parameters) -> dict:
+    seq = SUBJECTS[subject](n_frames=frames)
+    occupancy, grid, gt = render_sequence(seq, resolution=resolution)
+    volumes = VolumeSequence.from_array(occupancy, grid, source=f"<{subject} {resolution}³>")
+    start = time.perf_counter()
+    result = run(volumes, params)
+    seconds = time.perf_counter() - start
+    ev = evaluate(motion_arrays(result), gt)
+    return {
+        "subject": subject,
+        "resolution": resolution,
+        "frames": frames,
+        "voxels_per_frame": int(occupancy[0].sum()),
+        "bodies": result.n_bodies,
+        "true_bodies": ev.n_true_bodies,
+        "joints_found": ev.n_found,
+        "joints_true": ev.n_gt_joints,
+        "key_found": ev.n_key_found,
+        "key_true": ev.n_key_joints,
+        "key_missed": ev.key_missed,
+        "missed": ev.missed,
+        "mean_error_voxels": ev.mean_error_voxels,
+        "mean_error_world": ev.mean_error_world,
+        "purity": ev.purity,
+        "coverage": ev.coverage,
+        "f_measure": ev.f_measure,
+        "bone_cv_median_pct": ev.bone_cv_median_pct,
+        "seconds": seconds,
+        "ms_per_frame": 1000.0 * seconds / frames,
+        "stage_ms_per_frame": {k: 1000.0 * v / frames for k, v in result.timings.items()},
+        "stage_seconds": dict(result.timings),
+    }
+
+
+def _fmt(v, spec=".2f"):
+    return "-" if v is None else format(v, spec)
+
+
+def print_row(r: dict) -> None:
+    stages = " ".join(f"{k}={r['stage_ms_per_frame'].get(k, 0.0):.1f}" for k in STAGES)
+    print(
+        f"{r['subject']:10s} {r['resolution']:4d}³  bodies {r['bodies']:2d}/{r['true_bodies']:2d}  "
+        f"joints {r['joints_found']:2d}/{r['joints_true']:2d}  key {r['key_found']}/{r['key_true']}  "
+        f"err {_fmt(r['mean_error_voxels'])} vox ({_fmt(r['mean_error_world'], '.4f')})  "
+        f"F {_fmt(r['f_measure'], '.3f')}  CV {_fmt(r['bone_cv_median_pct'])}%  "
+        f"{r['ms_per_frame']:.1f} ms/frame"
+    )
+    print(f"{'':16s}ms/frame by stage: {stages}")
+    if r["missed"]:
+        print(f"{'':16s}missed: {', '.join(r['missed'])}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--subjects", default=",".join(SUBJECTS), help="comma-separated subject names")
+    ap.add_argument("--resolutions", default="64,128,256", help="comma-separated grid sizes")
+    ap.add_argument("--frames", type=int, default=90)
+    ap.add_argument("--json", help="also write the figures to this JSON file")
+    args = ap.parse_args(argv)
+    rows = []
+    print(PAPER_TABLE_1)
+    for subject in args.subjects.split(","):
+        for res in (int(r) for r in args.resolutions.split(",")):
+            row = bench(subject, res, args.frames, Parameters())
+            print_row(row)
+            sys.stdout.flush()
+            rows.append(row)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(rows, fh, indent=2, default=lambda o: o.item() if isinstance(o, np.generic) else str(o))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,142 @@
+"""Writing a pipeline `Result` in the output contract (see the README).
+
+``DIR/motion.npz``
+    ``joint_names`` [J], ``joint_parents`` [J] (-1 for the root),
+    ``joint_positions`` [T, J, 3] (world units), ``body_names`` [B],
+    ``body_transforms`` [T, B, 4, 4] (a point x0 of body b in frame 0 is at
+    ``M[t, b] @ inv(M[0, b]) @ x0`` in frame t), ``voxel_labels`` (body of every
+    occupied input voxel, frames concatenated, each frame in `numpy.flatnonzero`
+    order, -1 unassigned) and ``voxel_label_offsets`` [T + 1]; plus the grid
+    (``origin``, ``voxel_size``, ``grid_shape``, ``fps``, ``up``),
+    ``root_translation`` [T, 3] and ``joint_rotations`` [T, J, 3, 3] (each body's
+    rotation from the reference frame, the rotations the BVH encodes).
+    Joint j is where body j hangs from its parent body, so J = B.
+``DIR/ellipsoids.npz``
+    The tracked ellipsoids that define the final bodies: ``parameters``
+    [T, N, 10] (centre xyz, radii abc, orientation quaternion wxyz, world units),
+    ``path`` [N] (the path index of each, 0..N-1), ``body`` [N], ``voxel_counts``
+    [T, N], ``fitting_error`` [T, N] (world units); and every pass of steps 1–3
+    under ``pass{k}_parameters``, ``pass{k}_body``, ``pass{k}_depth``,
+    ``pass{k}_t_split``, ``pass{k}_t_sp``, ``pass{k}_integrals``, plus the
+    per-frame repairs of the first pass (``splits``, ``merges``, ``raw_counts``).
+``DIR/skeleton.bvh``
+    Hierarchy from the skeleton, rest offsets from the reference frame, root
+    translation + ZXY joint rotations per frame, frame time 1 / fps. Its forward
+    kinematics reproduce ``joint_positions``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .bvh import BvhMotion, BvhSkeleton, matrix_to_euler, motion_from_transforms, unwrap_euler, write_bvh
+from .ellipsoid import rotation_to_quaternion
+from .matching import Paths
+from .output import atomic_directory, save_npz
+from .pipeline import Result
+
+ROTATION_ORDER = "ZXY"
+
+
+def motion_arrays(result: Result) -> dict[str, np.ndarray]:
+    """The arrays of ``motion.npz``."""
+    grid = result.grid
+    return {
+        "joint_names": np.array(result.joint_names, dtype=str),
+        "joint_parents": np.asarray(result.joint_parents, dtype=np.int64),
+        "joint_positions": result.joint_positions,
+        "body_names": np.array(result.body_names, dtype=str),
+        "body_transforms": result.body_transforms,
+        "voxel_labels": result.voxel_labels.astype(np.int16),
+        "voxel_label_offsets": result.voxel_label_offsets.astype(np.int64),
+        "root_translation": result.joint_positions[:, 0] - result.joint_positions[0, 0],
+        "joint_rotations": result.motion.rotations,
+        "origin": np.asarray(grid.origin, dtype=float),
+        "voxel_size": np.float64(grid.voxel_size),
+        "grid_shape": np.asarray(grid.shape, dtype=np.int64),
+        "fps": np.float64(grid.fps),
+        "up": np.int64(grid.up),
+    }
+
+
+def _world_parameters(paths: Paths, result: Result) -> np.ndarray:
+    grid = result.grid
+    centers = grid.to_world(paths.centers)
+    radii = paths.radii * grid.voxel_size
+    quats = rotation_to_quaternion(paths.axes)
+    return np.concatenate([centers, radii, quats], axis=-1)
+
+
+def ellipsoid_arrays(result: Result) -> dict[str, np.ndarray]:
+    """The arrays of ``ellipsoids.npz``."""
+    vs = result.grid.voxel_size
+    out = {
+        "parameters": _world_parameters(result.paths, result),
+        "path": np.arange(result.paths.n_paths, dtype=np.int64),
+        "body": np.asarray(result.body_of_path, dtype=np.int64),
+        "voxel_counts": result.paths.counts.astype(np.int64),
+        "fitting_error": result.paths.errors * vs,
+        "n_passes": np.int64(len(result.passes)),
+    }
+    for k, p in enumerate(result.passes):
+        out[f"pass{k}_parameters"] = _world_parameters(p.paths, result)
+        out[f"pass{k}_body"] = np.asarray(p.body_of_path, dtype=np.int64)
+        out[f"pass{k}_depth"] = np.int64(p.depth)
+        out[f"pass{k}_t_split"] = np.float64(p.thresholds.t_split * vs)
+        out[f"pass{k}_t_sp"] = np.float64(p.t_sp * vs)
+        out[f"pass{k}_integrals"] = p.integrals * vs
+    first = result.passes[0].paths
+    out["splits"] = first.splits.astype(np.int64)
+    out["merges"] = first.merges.astype(np.int64)
+    out["raw_counts"] = first.raw_counts.astype(np.int64)
+    return out
+
+
+def bvh_motion(result: Result) -> BvhMotion:
+    """The BVH of the result: rest pose = the reference frame.
+
+    With motion-derived joints the skeleton is rigid, so root translation plus
+    the bodies' rotations reproduce every joint. The paper's per-frame joints move
+    within their bodies; for them every joint also gets position channels that
+    carry its frame-by-frame offset, so the file still reproduces them exactly.
+    """
+    names = result.joint_names
+    parents = result.joint_parents
+    rest = result.joint_positions[0]
+    frame_time = 1.0 / result.grid.fps
+    motion = motion_from_transforms(names, parents, rest, result.joint_positions[:, 0],
+                                    result.motion.rotations, frame_time, order=ROTATION_ORDER)
+    if result.parameters.joints != "paper":
+        return motion
+    # Offsets that move with the paper's joints: the position channels hold, in
+    # the parent's rotated frame, how far each joint is from its rest offset.
+    sk = motion.skeleton
+    rots = result.motion.rotations
+    pos = result.joint_positions
+    blocks = [pos[:, 0]]
+    channels = [sk.channels[0]]
+    for j in range(len(names)):
+        local = rots[:, j] if j == 0 else np.swapaxes(rots[:, parents[j]], -1, -2) @ rots[:, j]
+        angles = unwrap_euler(matrix_to_euler(local, ROTATION_ORDER), flip_branches=True)
+        if j > 0:
+            p = parents[j]
+            bone = np.einsum("tji,tj->ti", rots[:, p], pos[:, j] - pos[:, p])
+            blocks.append(bone - sk.offsets[j])
+            channels.append(["Xposition", "Yposition", "Zposition", *sk.channels[j]])
+        blocks.append(angles)
+    skeleton = BvhSkeleton(names=sk.names, parents=sk.parents, offsets=sk.offsets,
+                           channels=channels, end_sites=sk.end_sites)
+    return BvhMotion(skeleton=skeleton, frame_time=frame_time, values=np.concatenate(blocks, axis=1))
+
+
+def write_result(result: Result, out_dir: str | Path) -> Path:
+    """Write ``motion.npz``, ``ellipsoids.npz`` and ``skeleton.bvh`` into
+    ``out_dir``, atomically: the folder appears complete or not at all."""
+    out_dir = Path(out_dir)
+    with atomic_directory(out_dir) as tmp:
+        save_npz(tmp / "motion.npz", **motion_arrays(result))
+        save_npz(tmp / "ellipsoids.npz", **ellipsoid_arrays(result))
+        write_bvh(tmp / "skeleton.bvh", bvh_motion(result))
+    return out_dir
