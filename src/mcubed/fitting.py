@@ -56,7 +56,7 @@ class FitParameters:
         `mcubed.ellipsoid`).
     """
 
-    split_fraction: float = 0.025
+    split_fraction: float = 0.015
     merge_fraction: float | None = None
     min_error_voxels: float = 0.6
     max_levels: int = 7

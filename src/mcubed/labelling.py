@@ -114,8 +114,8 @@ def refine_reference_labels(
     motion: BodyMotion,
     frames: dict[int, tuple[np.ndarray, np.ndarray]],
     n_bodies: int,
-    reach: float = 4.0,
-    margin: float = 0.1,
+    reach: float = 6.0,
+    margin: float = 0.05,
 ) -> np.ndarray:
     """Relabel reference voxels by which nearby body's motion keeps them inside.
 
@@ -132,8 +132,8 @@ def refine_reference_labels(
     reach : float
         Bodies within this many voxels of a voxel are its candidates.
     margin : float
-        A candidate must keep the voxel inside in this fraction of the frames more
-        often than its first label does to take it.
+        Bodies whose scores (fraction of frames in which they keep the voxel
+        inside) are within this of the best are tied.
 
     Returns
     -------
@@ -157,10 +157,29 @@ def refine_reference_labels(
             hit[ok] = crop[i[:, 0], i[:, 1], i[:, 2]]
             inside += hit
         score[cand, b] = inside / max(len(frames), 1)
-    own = score[np.arange(len(x)), labels]
-    best = np.argmax(score, axis=1)
-    better = score[np.arange(len(x)), best] > own + margin
-    return np.where(better, best, labels).astype(labels.dtype)
+    # Voxels one body explains best are that body's core; a voxel several bodies
+    # explain equally well (near a joint, where all their motions keep it inside)
+    # goes to the nearest core among them, so the boundary falls between the
+    # parts the motion can tell apart instead of wherever the first labels put it.
+    best_score = score.max(axis=1)
+    tied = score >= (best_score - margin)[:, None]
+    n_tied = tied.sum(axis=1)
+    out = np.argmax(score, axis=1)
+    core = n_tied == 1
+    ambiguous = np.flatnonzero(~core)
+    if ambiguous.size:
+        dist = np.full((ambiguous.size, n_bodies), np.inf)
+        for b in range(n_bodies):
+            rows = np.flatnonzero(tied[ambiguous, b])
+            mine = core & (out == b)
+            if rows.size == 0 or not mine.any():
+                continue
+            dist[rows, b], _ = cKDTree(x[mine]).query(x[ambiguous[rows]], k=1)
+        nearest = np.argmin(dist, axis=1)
+        found = np.isfinite(dist[np.arange(ambiguous.size), nearest])
+        keep_own = tied[ambiguous, labels[ambiguous]]
+        out[ambiguous] = np.where(found, nearest, np.where(keep_own, labels[ambiguous], out[ambiguous]))
+    return out.astype(labels.dtype)
 
 
 def label_frame(occupied: np.ndarray, ref: ReferenceLabels, motion: BodyMotion, t: int) -> np.ndarray:

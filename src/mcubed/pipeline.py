@@ -35,9 +35,10 @@ from .fitting import FitParameters, Thresholds, adjacency, merge_stage, split_st
 from .identification import GROUPINGS, IDENTIFICATION_CURVES, IdentifyParameters, identify_bodies
 from .matching import MATCHING_METHODS, MatchParameters, Paths, match_frame_paper, predict, track_frame
 from .labelling import ReferenceLabels, label_frame, nearest_labels
+from .parallel import map_ordered
 from .progress import progress
 from .refinement import RefineParameters, merge_and_prune, refine_bodies
-from .registration import RegistrationParameters, Templates, register_sequence
+from .registration import FrameSurfaces, RegistrationParameters, Templates, register_sequence
 from .skeleton import JOINT_METHODS, Skeleton, build_skeleton, forward_joint_positions, paper_joints
 from .surface import frame_voxels
 from .volumes import Grid, VolumeSequence
@@ -61,6 +62,12 @@ class Parameters:
         Repeat steps 1–3 on each remainder after removing the largest body.
     max_depth : int
         Deepest level of that repetition.
+    revisit_largest : bool
+        Repeat steps 1–3 on the largest body too (the paper only repeats them on
+        the remainders).
+    workers : int or None
+        Threads for the per-frame stages (None: all cores); results do not
+        depend on it.
     min_part_voxels : float
         Remainders smaller than this fraction of the subject's voxels are kept as
         one body (too few voxels to split meaningfully).
@@ -75,6 +82,8 @@ class Parameters:
     iterative: bool = True
     max_depth: int = 4
     min_part_voxels: float = 0.004
+    revisit_largest: bool = False
+    workers: int | None = None
 
     def validate(self) -> None:
         if self.match.method not in MATCHING_METHODS:
@@ -200,7 +209,14 @@ class _Timer:
         return now
 
 
-def sample_sequence(volumes: VolumeSequence, timer: _Timer, show: bool):
+def _sample_frame(volume: np.ndarray, t: int, source):
+    fv = frame_voxels(volume)
+    if fv.n_occupied == 0:
+        raise InputError(source, f"frame {t} is empty (no occupied voxel)")
+    return fv.sample(), fv.n_occupied, fv.surface_normals() if t == 0 else None
+
+
+def sample_sequence(volumes: VolumeSequence, timer: _Timer, show: bool, workers: int | None = None):
     """Read every frame once and keep its weighted voxel sample.
 
     Returns
@@ -213,17 +229,18 @@ def sample_sequence(volumes: VolumeSequence, timer: _Timer, show: bool):
     """
     pts, surf, wts, n_occ = [], [], [], []
     start = time.perf_counter()
-    for t in progress(range(volumes.n_frames), "surface", show):
-        fv = frame_voxels(volumes.frame(t))
-        if fv.n_occupied == 0:
-            raise InputError(volumes.frame_source(t), f"frame {t} is empty (no occupied voxel)")
-        s = fv.sample()
+    frames = range(volumes.n_frames)
+
+    def one(t: int):
+        return _sample_frame(volumes.frame(t), t, volumes.frame_source(t))
+
+    for t, (s, n, normals) in zip(frames, progress(map_ordered(one, frames, workers), "surface", show)):
         pts.append(s.points)
         surf.append(s.surface)
         wts.append(s.weights)
-        n_occ.append(fv.n_occupied)
+        n_occ.append(n)
         if t == 0:
-            normals0 = fv.surface_normals()
+            normals0 = normals
     timer.add("surface", start)
     return Samples(pts, surf, wts), n_occ, normals0
 
@@ -304,10 +321,18 @@ def discover_bodies(samples: Samples, params: Parameters, timer: _Timer, show: b
             keep(list(range(n_b)))
             return
         largest = int(np.argmax(size))
-        keep([largest])
         rest = np.flatnonzero(body != largest)
         # Remainders: the other ellipsoids, grouped by touching in the first frame.
         comp = _components(sub.points[0], pr.labels[0], rest)
+        mine = np.flatnonzero(body == largest)
+        if params.revisit_largest and mine.size > 1:
+            # Beyond the paper: the largest body is examined on its own too, with
+            # thresholds from its own extent, so a part it swallowed (a head, a
+            # turntable) is not lost for good; parts split in error are joined
+            # again once their motion is known (`mcubed.refinement`).
+            comp = [mine] + comp
+        else:
+            keep([largest])
         for c in comp:
             in_c = np.zeros(len(pr.paths.counts[0]), bool)
             in_c[c] = True
@@ -368,7 +393,8 @@ def run(
     params = params or Parameters()
     params.validate()
     timer = _Timer()
-    samples, n_occupied, normals0 = sample_sequence(volumes, timer, show_progress)
+    workers = params.workers
+    samples, n_occupied, normals0 = sample_sequence(volumes, timer, show_progress, workers)
     t_count = samples.n_frames
 
     passes, found = discover_bodies(samples, params, timer, show_progress)
@@ -400,14 +426,14 @@ def run(
     # correct the reference labels with that motion, look for parts the
     # identification missed, and register again.
     reg = params.registration
-    targets = [p[s] for p, s in zip(samples.points, samples.surface)]
+    surfaces = FrameSurfaces([p[s] for p, s in zip(samples.points, samples.surface)])
     ref_voxels = frame_voxels(volumes.frame(0))
     ref_occupied = ref_voxels.occupied
     ref_surface = ref_occupied[ref_voxels.surface].astype(float)
     ref_labels = nearest_labels(ref_occupied.astype(float), samples.points[0], sample_labels[0])
     templates = Templates.from_labels(ref_surface, normals0, ref_labels[ref_voxels.surface],
                                       n_bodies, reg.max_template_points)
-    motion, _ = register_sequence(templates, targets, motion, reg)
+    motion, _ = register_sequence(templates, surfaces, motion, reg, workers=workers)
     probe = np.unique(np.linspace(0, t_count - 1, min(t_count, 24)).round().astype(int))
     probe = [int(t) for t in probe if t != 0]
     crops = {}
@@ -415,15 +441,16 @@ def run(
         fv = frame_voxels(volumes.frame(t))
         crops[t] = (fv.lo, fv.crop)
     ref_labels, motion = refine_bodies(ref_occupied, ref_voxels.surface, normals0, ref_labels, motion,
-                                       targets, crops, reg, params.refine)
-    ref_labels, motion, mapping = merge_and_prune(ref_occupied, ref_labels, motion, params.refine)
+                                       surfaces, crops, reg, params.refine)
+    ref_labels, motion, mapping = merge_and_prune(ref_occupied, ref_voxels.surface, normals0, ref_labels,
+                                                  motion, surfaces, probe, reg, params.refine)
     n_bodies = motion.rotations.shape[1]
     body_of_path = mapping[np.minimum(body_of_path, len(mapping) - 1)]
     reference = ReferenceLabels.from_points(ref_occupied, ref_labels, n_bodies)
     templates = Templates.from_labels(ref_surface, normals0, ref_labels[ref_voxels.surface], n_bodies,
                                       reg.max_template_points)
-    motion, residuals = register_sequence(templates, targets, motion, reg,
-                                          iterations=reg.refine_iterations)
+    motion, residuals = register_sequence(templates, surfaces, motion, reg,
+                                          iterations=reg.refine_iterations, workers=workers)
     start = timer.add("registration", start)
 
     sizes = np.bincount(ref_labels, minlength=n_bodies)
@@ -460,7 +487,7 @@ def run(
     body_transforms = _world_transforms(motion, grid)
     start = timer.add("skeleton", start)
 
-    labels, offsets = label_voxels(volumes, reference, motion, n_occupied, show_progress)
+    labels, offsets = label_voxels(volumes, reference, motion, n_occupied, show_progress, workers)
     timer.add("labelling", start)
 
     names = body_names(skeleton, joints_vox[0], grid.up)
@@ -492,14 +519,19 @@ def _world_transforms(motion: BodyMotion, grid: Grid) -> np.ndarray:
     return m
 
 
-def label_voxels(volumes, reference: ReferenceLabels, motion: BodyMotion, n_occupied, show: bool):
+def label_voxels(volumes, reference: ReferenceLabels, motion: BodyMotion, n_occupied, show: bool,
+                 workers: int | None = None):
     """Body of every occupied voxel, frames concatenated in flatnonzero order."""
     offsets = np.zeros(len(n_occupied) + 1, dtype=np.int64)
     offsets[1:] = np.cumsum(n_occupied)
     out = np.empty(int(offsets[-1]), dtype=np.int16)
-    for t in progress(range(volumes.n_frames), "labelling", show):
-        occupied = frame_voxels(volumes.frame(t)).occupied
-        out[offsets[t] : offsets[t + 1]] = label_frame(occupied, reference, motion, t)
+
+    def one(t: int) -> np.ndarray:
+        return label_frame(frame_voxels(volumes.frame(t)).occupied, reference, motion, t)
+
+    frames = range(volumes.n_frames)
+    for t, lab in zip(frames, progress(map_ordered(one, frames, workers), "labelling", show)):
+        out[offsets[t] : offsets[t + 1]] = lab
     return out, offsets
 
 

@@ -25,7 +25,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from .bodies import BodyMotion
-from .registration import RegistrationParameters, Templates, register_frame
+from .registration import FrameSurfaces, RegistrationParameters, Templates, register_frame
 
 
 @dataclass(frozen=True)
@@ -45,9 +45,9 @@ class RefineParameters:
     min_part : float
         Smallest new part, as a fraction of the reference surface voxels.
     max_rounds : int
-    merge_voxels : float
-        Neighbouring bodies that move apart by less than this (voxels, at the
-        smaller one's voxels, in 90 % of the frames) are one body.
+    merge_extra : float
+        Neighbouring bodies are one when a single pose leaves at most this
+        fraction more of either one's surface unexplained than their own poses.
     min_body : float
         Bodies with fewer reference voxels than this fraction of the subject's are
         given to the neighbour they touch most.
@@ -57,21 +57,21 @@ class RefineParameters:
     quantile: float = 0.75
     noise_factor: float = 2.5
     min_voxels: float = 1.5
-    min_part: float = 0.01
+    min_part: float = 0.004
     max_rounds: int = 3
-    merge_voxels: float = 1.25
-    min_body: float = 0.002
+    merge_extra: float = 0.03
+    min_body: float = 0.008
 
 
 def inconsistency(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,
-                  trees: dict[int, cKDTree], quantile: float) -> np.ndarray:
+                  surfaces: FrameSurfaces, probe: list[int], quantile: float) -> np.ndarray:
     """How far each reference surface voxel, moved by its body's pose, lands from
     the surface, as a quantile over the probe frames (voxels)."""
-    d = np.zeros((len(trees), len(points)))
-    for i, (t, tree) in enumerate(trees.items()):
+    d = np.zeros((len(probe), len(points)))
+    for i, t in enumerate(probe):
         moved = np.einsum("nij,nj->ni", motion.rotations[t, labels], points) + motion.translations[t, labels]
-        d[i], _ = tree.query(moved, k=1)
-    return np.quantile(d, quantile, axis=0) if len(trees) else np.zeros(len(points))
+        d[i], _ = surfaces.tree(t).query(moved, k=1)
+    return np.quantile(d, quantile, axis=0) if len(probe) else np.zeros(len(points))
 
 
 def _components(points: np.ndarray, mask: np.ndarray) -> list[np.ndarray]:
@@ -90,28 +90,31 @@ def _components(points: np.ndarray, mask: np.ndarray) -> list[np.ndarray]:
 
 
 def track_part(template: Templates, host: int, motion: BodyMotion,
-               targets: list[np.ndarray], params: RegistrationParameters,
+               surfaces: FrameSurfaces, params: RegistrationParameters,
+               frames: list[int] | None = None,
                reference: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pose of a new part in every frame, each frame started from the previous
-    frame's pose moved on by the host's motion.
+    """Pose of a new part, registered frame after frame along ``frames`` (default
+    all) from the reference frame outwards, each started from the previous one's
+    pose moved on by the host's motion in between.
 
-    Returns rotations [T, 3, 3], translations [T, 3], residuals [T].
+    Returns rotations [T, 3, 3], translations [T, 3], residuals [T] (identity and
+    zero for frames not in ``frames``).
     """
     t_count = motion.n_frames
+    frames = sorted(set(range(t_count) if frames is None else frames) | {reference})
     rot = np.tile(np.eye(3), (t_count, 1, 1))
     trans = np.zeros((t_count, 3))
     res = np.zeros(t_count)
     hr, ht = motion.rotations[:, host], motion.translations[:, host]
-    for step in (1, -1):
-        frames = range(reference + 1, t_count) if step == 1 else range(reference - 1, -1, -1)
-        for t in frames:
-            prev = t - step
+    ref_pos = frames.index(reference)
+    for chain in (frames[ref_pos:], frames[ref_pos::-1]):
+        for prev, t in zip(chain[:-1], chain[1:]):
             # Host delta from frame prev to t, applied to the part's pose at prev.
             d_rot = hr[t] @ hr[prev].T
             d_trans = ht[t] - d_rot @ ht[prev]
             r0 = d_rot @ rot[prev]
             t0 = d_rot @ trans[prev] + d_trans
-            r, tr, rs = register_frame(template, targets[t], r0[None], t0[None], params)
+            r, tr, rs = register_frame(template, surfaces.tree(t), r0[None], t0[None], params)
             rot[t], trans[t], res[t] = r[0], tr[0], rs[0]
     return rot, trans, res
 
@@ -121,8 +124,8 @@ def find_missed_bodies(
     surface_normals: np.ndarray,
     labels: np.ndarray,
     motion: BodyMotion,
-    targets: list[np.ndarray],
-    trees: dict[int, cKDTree],
+    surfaces: FrameSurfaces,
+    probe: list[int],
     reg: RegistrationParameters,
     params: RefineParameters,
 ) -> tuple[np.ndarray, BodyMotion, int]:
@@ -135,10 +138,10 @@ def find_missed_bodies(
     labels : ndarray [S] int
         Their bodies.
     motion : BodyMotion
-    targets : list of ndarray
+    surfaces : FrameSurfaces
         Surface voxels of every frame.
-    trees : dict of int to cKDTree
-        Search trees of the probe frames' surface voxels.
+    probe : list of int
+        Frames to test consistency in.
     reg : RegistrationParameters
     params : RefineParameters
 
@@ -154,23 +157,45 @@ def find_missed_bodies(
     labels = labels.copy()
     added = 0
     min_size = max(12, int(params.min_part * len(surface_points)))
-    u = inconsistency(surface_points, labels, motion, trees, params.quantile)
+    u = inconsistency(surface_points, labels, motion, surfaces, probe, params.quantile)
     tol = max(params.noise_factor * float(np.median(u)), params.min_voxels)
+    near = cKDTree(surface_points)
     for comp in _components(surface_points, u > tol):
         if comp.size < min_size:
             continue
         host = int(np.bincount(labels[comp]).argmax())
+        # Voxels given to the wrong neighbour (near a joint) are explained by that
+        # neighbour's pose: they change hands, they are not a new part.
+        around = np.unique(labels[np.concatenate(near.query_ball_point(surface_points[comp], r=3.0))])
+        best_body, best_frac = -1, 0.0
+        for b in around:
+            if b == host:
+                continue
+            u_b = inconsistency(surface_points[comp], np.full(comp.size, b), motion, surfaces, probe,
+                                params.quantile)
+            frac = float((u_b <= tol).mean())
+            if frac > best_frac:
+                best_body, best_frac = int(b), frac
+        if best_frac >= 0.7:
+            labels[comp] = best_body
+            continue
         tpl = Templates(surface_points[comp], surface_normals[comp], np.zeros(comp.size, np.int64), 1)
-        rot, trans, _ = track_part(tpl, host, motion, targets, reg)
-        part = BodyMotion(np.concatenate([motion.rotations, rot[:, None]], axis=1),
-                          np.concatenate([motion.translations, trans[:, None]], axis=1))
+
+        def with_part(frames):
+            rot, trans, _ = track_part(tpl, host, motion, surfaces, reg, frames)
+            return BodyMotion(np.concatenate([motion.rotations, rot[:, None]], axis=1),
+                              np.concatenate([motion.translations, trans[:, None]], axis=1))
+
         trial = labels.copy()
         trial[comp] = motion.rotations.shape[1]
-        u_new = inconsistency(surface_points[comp], trial[comp], part, trees, params.quantile)
+        # Judge the candidate on the probe frames alone (a cheap chain of
+        # registrations); only a real part is tracked through every frame.
+        u_new = inconsistency(surface_points[comp], trial[comp], with_part(probe), surfaces, probe,
+                              params.quantile)
         # A real part is explained by a pose of its own.
         if np.median(u_new) > 0.5 * tol:
             continue
-        labels, motion = trial, part
+        labels, motion = trial, with_part(None)
         added += 1
     return labels, motion, added
 
@@ -181,7 +206,7 @@ def refine_bodies(
     normals: np.ndarray,
     labels: np.ndarray,
     motion: BodyMotion,
-    targets: list[np.ndarray],
+    surfaces: FrameSurfaces,
     crops: dict[int, tuple[np.ndarray, np.ndarray]],
     reg: RegistrationParameters,
     params: RefineParameters,
@@ -201,7 +226,7 @@ def refine_bodies(
     labels : ndarray [M] int
         Body of each.
     motion : BodyMotion
-    targets : list of ndarray
+    surfaces : FrameSurfaces
         Surface voxels of every frame.
     crops : dict of int to (lo, crop)
         Occupancy of the probe frames.
@@ -213,46 +238,125 @@ def refine_bodies(
     labels : ndarray [M]
     motion : BodyMotion
     """
-    from .labelling import nearest_labels, refine_reference_labels
+    from .labelling import nearest_labels
     from .registration import register_sequence
 
     points = occupied.astype(float)
     surf_points = points[surface]
-    trees = {t: cKDTree(targets[t]) for t in crops if len(targets[t])}
+    probe = sorted(crops)
     n_bodies = motion.rotations.shape[1]
-    labels = refine_reference_labels(occupied, labels, motion, crops, n_bodies)
+    labels = _settle_labels(occupied, labels, motion, crops, n_bodies)
     if not params.enabled:
         return labels, motion
     for _ in range(params.max_rounds):
         surf_labels, motion, added = find_missed_bodies(
-            surf_points, normals, labels[surface], motion, targets, trees, reg, params)
+            surf_points, normals, labels[surface], motion, surfaces, probe, reg, params)
         if not added:
             break
         n_bodies += added
         # The interior follows the nearest surface voxel, then the motion test.
         labels = nearest_labels(points, surf_points, surf_labels)
         tpl = Templates.from_labels(surf_points, normals, labels[surface], n_bodies, reg.max_template_points)
-        motion, _ = register_sequence(tpl, targets, motion, reg, iterations=reg.refine_iterations)
-        labels = refine_reference_labels(occupied, labels, motion, crops, n_bodies)
+        motion, _ = register_sequence(tpl, surfaces, motion, reg, iterations=reg.refine_iterations)
+        labels = _settle_labels(occupied, labels, motion, crops, n_bodies)
     return labels, motion
+
+
+def _settle_labels(occupied, labels, motion, crops, n_bodies, rounds: int = 1):
+    """Motion-consistency relabelling repeated until the labels stop changing
+    (each round lets a body take voxels a little further from its region)."""
+    from .labelling import refine_reference_labels
+
+    for _ in range(rounds):
+        new = refine_reference_labels(occupied, labels, motion, crops, n_bodies)
+        changed = np.count_nonzero(new != labels)
+        labels = new
+        if changed <= 0.001 * len(labels):
+            break
+    return labels
+
+
+def _one_body(points, normals, labels, small, large, motion, surfaces, probe, reg, params, tol) -> bool:
+    """Whether one rigid pose per frame explains the surfaces of two bodies.
+
+    The pose is registered to both bodies' surface voxels together, starting
+    from the larger body's. Under it, hardly more of either body's surface may
+    leave the subject's surface (inconsistency above the tolerance) than under
+    the bodies' own poses: a region-wise test, since a part that turns about its
+    own axis of symmetry shows only in its asymmetric minority of voxels.
+    """
+    sel_s = np.flatnonzero(labels == small)
+    sel_l = np.flatnonzero(labels == large)
+    if sel_s.size == 0 or sel_l.size == 0:
+        return True
+
+    def thin(idx):
+        return idx if idx.size <= reg.max_template_points else idx[
+            np.linspace(0, idx.size - 1, reg.max_template_points).round().astype(int)]
+
+    sel_s, sel_l = thin(sel_s), thin(sel_l)
+    # Cheap first look: carried by the larger body's own pose, does the smaller
+    # one stay on the surface about as well as by its own? If far worse, no
+    # common pose will do (a shared pose only differs from the larger one's where
+    # the larger body is itself ambiguous, i.e. symmetric, which this test
+    # forgives since a symmetric surface stays on itself).
+    own_s = inconsistency(points[sel_s], np.full(sel_s.size, small), motion, surfaces, probe, params.quantile)
+    by_l = inconsistency(points[sel_s], np.full(sel_s.size, large), motion, surfaces, probe, params.quantile)
+    if (by_l > tol).mean() - (own_s > tol).mean() > 0.25:
+        return False
+    both = np.concatenate([sel_s, sel_l])
+    own = np.concatenate([np.full(sel_s.size, small), np.full(sel_l.size, large)])
+    tpl = Templates(points[both], normals[both], np.zeros(both.size, np.int64), 1)
+    joint = np.zeros((len(probe), both.size))
+    for i, t in enumerate(probe):
+        tree = surfaces.tree(t)
+        r, tr, _ = register_frame(tpl, tree, motion.rotations[t, large][None],
+                                  motion.translations[t, large][None], reg)
+        joint[i], _ = tree.query(points[both] @ r[0].T + tr[0], k=1)
+    u_joint = np.quantile(joint, params.quantile, axis=0) > tol
+    u_own = inconsistency(points[both], own, motion, surfaces, probe, params.quantile) > tol
+    n_s = sel_s.size
+    extra_s = u_joint[:n_s].mean() - u_own[:n_s].mean()
+    extra_l = u_joint[n_s:].mean() - u_own[n_s:].mean()
+    return bool(extra_s <= params.merge_extra and extra_l <= params.merge_extra)
 
 
 def merge_and_prune(
     occupied: np.ndarray,
+    surface: np.ndarray,
+    normals: np.ndarray,
     labels: np.ndarray,
     motion: BodyMotion,
+    surfaces: FrameSurfaces,
+    probe: list[int],
+    reg: RegistrationParameters,
     params: RefineParameters,
-    max_points: int = 300,
-) -> tuple[np.ndarray, BodyMotion]:
+) -> tuple[np.ndarray, BodyMotion, np.ndarray]:
     """Join neighbouring bodies that move as one, and drop bodies too small to be
     parts, so that every body left moves against each of its neighbours.
+
+    Two touching bodies are one when a single pose, registered to both of their
+    surfaces, leaves hardly more of either unexplained (beyond the tolerance of
+    `find_missed_bodies`) than their own poses do. Comparing the two
+    bodies' own poses instead would keep apart two pieces of one cylinder whose
+    registrations spun differently about its axis, which the voxels cannot tell
+    apart; carrying one body by the other's pose alone would join a part that
+    moves along its neighbour's surface.
 
     Parameters
     ----------
     occupied : ndarray [M, 3] int
         Reference voxels.
+    surface : ndarray [M] bool
+    normals : ndarray [S, 3]
+        Normals of the surface voxels.
     labels : ndarray [M] int
     motion : BodyMotion
+    surfaces : FrameSurfaces
+        Surface voxels of every frame.
+    probe : list of int
+        Frames to test in.
+    reg : RegistrationParameters
     params : RefineParameters
 
     Returns
@@ -268,34 +372,33 @@ def merge_and_prune(
 
     n = motion.rotations.shape[1]
     points = occupied.astype(float)
+    surf_points = points[surface]
     alive = np.ones(n, bool)
     into = np.arange(n)
-    while True:
+    u = inconsistency(surf_points, labels[surface], motion, surfaces, probe, params.quantile)
+    tol = max(params.noise_factor * float(np.median(u)), params.min_voxels)
+    rejected: set[tuple[int, int]] = set()
+    while alive.sum() > 1:
         sizes = np.bincount(labels, minlength=n)
         contact = contact_counts(occupied, labels, n)
-        best = None
-        for a in range(n):
-            for b in range(a + 1, n):
-                if not (alive[a] and alive[b]) or contact[a, b] == 0:
-                    continue
-                small = a if sizes[a] < sizes[b] else b
-                idx = np.flatnonzero(labels == small)
-                if idx.size > max_points:
-                    idx = idx[np.linspace(0, idx.size - 1, max_points).round().astype(int)]
-                x = points[idx]
-                pa = np.einsum("tij,nj->tni", motion.rotations[:, a], x) + motion.translations[:, a, None]
-                pb = np.einsum("tij,nj->tni", motion.rotations[:, b], x) + motion.translations[:, b, None]
-                apart = np.sqrt(((pa - pb) ** 2).sum(-1).mean(-1))
-                stat = float(np.quantile(apart, 0.9))
-                if stat < params.merge_voxels and (best is None or stat < best[0]):
-                    best = (stat, a, b)
-        if best is None:
+        pairs = sorted(
+            ((a, b) for a in range(n) for b in range(a + 1, n)
+             if alive[a] and alive[b] and contact[a, b] > 0 and (a, b) not in rejected),
+            key=lambda ab: min(sizes[ab[0]], sizes[ab[1]]),
+        )
+        merged = False
+        for a, b in pairs:
+            small, large = (a, b) if sizes[a] < sizes[b] else (b, a)
+            if _one_body(surf_points, normals, labels[surface], small, large, motion, surfaces, probe,
+                         reg, params, tol):
+                labels = np.where(labels == small, large, labels)
+                into[into == small] = large
+                alive[small] = False
+                merged = True
+                break
+            rejected.add((a, b))
+        if not merged:
             break
-        _, a, b = best
-        keep, drop = (a, b) if sizes[a] >= sizes[b] else (b, a)
-        labels = np.where(labels == drop, keep, labels)
-        into[into == drop] = keep
-        alive[drop] = False
     # Bodies too small to be parts go to the neighbour they touch most.
     sizes = np.bincount(labels, minlength=n)
     floor = max(20, int(params.min_body * len(labels)))

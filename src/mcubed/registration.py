@@ -22,6 +22,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .bodies import BodyMotion
+from .parallel import map_ordered
 
 
 @dataclass(frozen=True)
@@ -95,6 +96,27 @@ class Templates:
         return cls(np.concatenate(pts), np.concatenate(nrm), np.concatenate(body), n_bodies)
 
 
+class FrameSurfaces:
+    """Surface voxels of every frame, with a search tree per frame built on first
+    use and kept: registration, the search for missed bodies and the merge tests
+    all query the same frames many times."""
+
+    def __init__(self, points: list[np.ndarray]):
+        self.points = points
+        self._trees: dict[int, cKDTree] = {}
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def tree(self, t: int) -> cKDTree:
+        tree = self._trees.get(t)
+        if tree is None:
+            # Built at most once per frame even when threads ask together: a
+            # duplicate build would only cost time, never change a result.
+            tree = self._trees.setdefault(t, cKDTree(self.points[t]))
+        return tree
+
+
 def rodrigues(omega: np.ndarray) -> np.ndarray:
     """Rotation matrices [..., 3, 3] of rotation vectors ``omega`` [..., 3]."""
     from scipy.spatial.transform import Rotation
@@ -105,7 +127,7 @@ def rodrigues(omega: np.ndarray) -> np.ndarray:
 
 def register_frame(
     templates: Templates,
-    target: np.ndarray,
+    tree: cKDTree,
     rotations: np.ndarray,
     translations: np.ndarray,
     params: RegistrationParameters,
@@ -118,8 +140,8 @@ def register_frame(
     Parameters
     ----------
     templates : Templates
-    target : ndarray [M, 3]
-        The frame's surface voxels.
+    tree : cKDTree
+        Search tree of the frame's surface voxels.
     rotations, translations : ndarray [B, 3, 3], [B, 3]
         Starting poses.
     params : RegistrationParameters
@@ -139,9 +161,9 @@ def register_frame(
     rot = rotations.copy()
     trans = translations.copy()
     residual = np.zeros(n_b)
+    target = tree.data
     if len(target) == 0 or len(p) == 0:
         return rot, trans, residual
-    tree = cKDTree(target)
     for _ in range(params.iterations):
         x = np.einsum("nij,nj->ni", rot[body], p) + trans[body]
         xn = np.einsum("nij,nj->ni", rot[body], pn)
@@ -182,26 +204,29 @@ def _segment_sum(values: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> 
 
 
 def _segment_median(values: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Medians of consecutive segments (the upper middle element; 0 if empty)."""
+    seg = np.repeat(np.arange(len(counts)), counts)
+    order = np.lexsort((values, seg))
     out = np.zeros(len(counts))
-    for b, (s, c) in enumerate(zip(starts, counts)):
-        if c:
-            out[b] = np.median(values[s : s + c])
+    nz = counts > 0
+    out[nz] = values[order[starts[nz] + counts[nz] // 2]]
     return out
 
 
 def register_sequence(
     templates: Templates,
-    targets: list[np.ndarray],
+    surfaces: FrameSurfaces,
     initial: BodyMotion,
     params: RegistrationParameters,
     reference: int = 0,
     iterations: int | None = None,
+    workers: int | None = None,
 ) -> tuple[BodyMotion, np.ndarray]:
     """Refine every frame's poses (the reference frame stays the identity).
 
     Parameters
     ----------
-    targets : list of ndarray
+    surfaces : FrameSurfaces
         Surface voxels of every frame.
 
     Returns
@@ -214,8 +239,11 @@ def register_sequence(
     rot = initial.rotations.copy()
     trans = initial.translations.copy()
     res = np.zeros(rot.shape[:2])
-    for t, pts in enumerate(targets):
-        if t == reference:
-            continue
-        rot[t], trans[t], res[t] = register_frame(templates, pts, rot[t], trans[t], params)
+    frames = [t for t in range(len(surfaces)) if t != reference and len(surfaces.points[t])]
+
+    def one(t: int):
+        return register_frame(templates, surfaces.tree(t), rot[t], trans[t], params)
+
+    for t, (r, tr, rs) in zip(frames, map_ordered(one, frames, workers)):
+        rot[t], trans[t], res[t] = r, tr, rs
     return BodyMotion(rot, trans), res
