@@ -69,8 +69,11 @@ def atomic_directory(path: str | Path) -> Iterator[Path]:
         raise
 
 
-def save_npz(path: str | Path, compress: bool = False, **arrays) -> None:
+def save_npz(path: str | Path, /, compress: bool = False, **arrays) -> None:
     """Write arrays to an ``.npz`` atomically, byte-identical for identical arrays.
+
+    ``path`` is positional-only, so that an array may be called ``path`` (as in
+    ``ellipsoids.npz``); ``compress`` cannot be an array name.
 
     `numpy.savez` stamps each member with the current time; a fixed timestamp
     keeps repeated runs bit-for-bit reproducible.

@@ -204,6 +204,16 @@ class VolumeSequence:
         return self._files[t] if self._files is not None else self.source
 
     def _check_not_all_empty(self) -> None:
+        if self._array is not None:
+            # In memory: check every frame at once and name the first empty one
+            # (the pipeline would stop there anyway, after reading the others).
+            occupied = self._array.any(axis=(1, 2, 3))
+            if not occupied.any():
+                raise InputError(self.source, "every frame is empty (no occupied voxel)")
+            if not occupied.all():
+                t = int(np.flatnonzero(~occupied)[0])
+                raise InputError(self.source, f"frame {t} is empty (no occupied voxel)")
+            return
         for t in range(self.n_frames):
             if self.frame(t).any():
                 return
@@ -233,16 +243,30 @@ def open_volumes(path: str | Path) -> VolumeSequence:
         raise InputError(path, "no such file or folder")
     if path.is_dir():
         return _open_folder(path)
+    if path.suffix.lower() == ".npy":
+        raise InputError(path, "a single .npy is one frame: put the frames in a folder "
+                               "beside a grid.json, or write an .npz sequence")
     if path.suffix.lower() != ".npz":
         raise InputError(path, "unknown input kind (expected a .npz file or a folder of .npy frames)")
     return _open_npz(path)
 
 
 def _open_npz(path: Path) -> VolumeSequence:
+    # np.load guesses the format from the first bytes: a truncated archive or an
+    # .npy renamed to .npz would otherwise come back as something else (or as a
+    # complaint about pickles).
+    try:
+        is_zip = zipfile.is_zipfile(path)
+    except OSError as exc:
+        raise InputError(path, f"cannot read ({exc.strerror or exc})") from None
+    if not is_zip:
+        raise InputError(path, "not a readable .npz archive (not a zip file, or truncated)")
     try:
         archive = np.load(path, allow_pickle=False)
     except Exception as exc:
         raise InputError(path, f"not a readable .npz archive ({_reason(exc)})") from None
+    if not isinstance(archive, np.lib.npyio.NpzFile):
+        raise InputError(path, "not a readable .npz archive")
     with archive:
         keys = set(archive.files)
         for key in ("occupancy", "origin", "voxel_size"):
@@ -314,8 +338,13 @@ def _open_folder(path: Path) -> VolumeSequence:
         expected = header_end + math.prod(fshape) * dtype.itemsize
         if f.stat().st_size < expected:
             raise InputError(f, "file is truncated")
-    if "shape" in meta and tuple(meta["shape"]) != shape:
-        raise InputError(meta_path, f"shape {tuple(meta['shape'])} differs from the frames' {shape}")
+    if "shape" in meta:
+        declared = meta["shape"]
+        if (not isinstance(declared, list) or len(declared) != 3
+                or not all(isinstance(v, int) and not isinstance(v, bool) for v in declared)):
+            raise InputError(meta_path, f"shape must be a list of 3 integers, got {declared!r}")
+        if tuple(declared) != shape:
+            raise InputError(meta_path, f"shape {tuple(declared)} differs from the frames' {shape}")
     grid = make_grid(shape, meta["origin"], meta["voxel_size"], meta.get("fps"), meta.get("up"),
                      source=meta_path)
     seq = VolumeSequence(grid=grid, n_frames=len(files), source=path, _files=files)
