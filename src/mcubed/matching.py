@@ -120,14 +120,16 @@ def normalised_radius(points: np.ndarray, ell: EllipsoidSet) -> np.ndarray:
     return np.sqrt(np.einsum("nki,nki->nk", local, local))
 
 
-def assign(points: np.ndarray, ell: EllipsoidSet, reach: float = 1.8) -> np.ndarray:
+def assign(points: np.ndarray, ell: EllipsoidSet, reach: float = 1.8,
+           point_group: np.ndarray | None = None, ell_group: np.ndarray | None = None) -> np.ndarray:
     """Index of the ellipsoid in which each point lies relatively deepest.
 
     Each ellipsoid is only tested against the points inside its bounding box grown
     ``reach`` times (the ellipsoid the point is deepest in is almost always within
     that), found by a binary search on the points sorted along their longest
     extent; the rare points outside every grown box are tested against all
-    ellipsoids.
+    ellipsoids. With ``point_group`` and ``ell_group``, a point is only given to an
+    ellipsoid of its own group.
     """
     n = len(points)
     best = np.full(n, np.inf)
@@ -138,6 +140,7 @@ def assign(points: np.ndarray, ell: EllipsoidSet, reach: float = 1.8) -> np.ndar
     others = [i for i in range(3) if i != axis]
     order = np.argsort(points[:, axis], kind="stable")
     sorted_pts = points[order]
+    sorted_group = None if point_group is None else point_group[order]
     key = sorted_pts[:, axis]
     # Half-extent of each grown ellipsoid's bounding box along each world axis.
     half = reach * np.sqrt(np.einsum("kij,kj->ki", ell.axes**2, ell.radii**2))
@@ -151,6 +154,8 @@ def assign(points: np.ndarray, ell: EllipsoidSet, reach: float = 1.8) -> np.ndar
         d = sorted_pts[s:e] - ell.centers[k]
         inside = (np.abs(d[:, others[0]]) <= half[k, others[0]]) & (
             np.abs(d[:, others[1]]) <= half[k, others[1]])
+        if sorted_group is not None:
+            inside &= sorted_group[s:e] == ell_group[k]
         local = d[inside] @ inv_axes[k]
         q = np.einsum("ni,ni->n", local, local)
         idx = order[s:e][inside]
@@ -159,7 +164,10 @@ def assign(points: np.ndarray, ell: EllipsoidSet, reach: float = 1.8) -> np.ndar
         label[idx[better]] = k
     rest = np.flatnonzero(label < 0)
     if rest.size:
-        label[rest] = np.argmin(normalised_radius(points[rest], ell), axis=1)
+        q = normalised_radius(points[rest], ell)
+        if point_group is not None:
+            q[point_group[rest][:, None] != ell_group[None, :]] = np.inf
+        label[rest] = np.argmin(q, axis=1)
     return label
 
 
@@ -194,6 +202,8 @@ def track_frame(
     params: MatchParameters,
     radii: np.ndarray | None = None,
     weights: np.ndarray | None = None,
+    point_group: np.ndarray | None = None,
+    ell_group: np.ndarray | None = None,
 ) -> tuple[np.ndarray, EllipsoidSet]:
     """Partition one frame's voxels among predicted ellipsoids and refit them.
 
@@ -210,6 +220,9 @@ def track_frame(
         of a neighbour grow and take more.
     weights : ndarray [N], optional
         Voxels each point stands for.
+    point_group, ell_group : ndarray, optional
+        Independent sets tracked together: points only go to ellipsoids of their
+        own group (see `assign`).
 
     Returns
     -------
@@ -225,7 +238,7 @@ def track_frame(
     k = len(ell)
     labels = np.zeros(len(points), dtype=np.intp)
     for _ in range(max(1, params.iterations)):
-        labels = assign(points, ell)
+        labels = assign(points, ell, point_group=point_group, ell_group=ell_group)
         fitted = fit_pieces(points, surface, labels, k, fit, weights)
         axes = align_axes(ell.axes, fitted.axes)
         new = EllipsoidSet(fitted.centers, axes, radii, fitted.counts, fitted.errors)

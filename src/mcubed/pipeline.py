@@ -245,46 +245,102 @@ def sample_sequence(volumes: VolumeSequence, timer: _Timer, show: bool, workers:
     return Samples(pts, surf, wts), n_occ, normals0
 
 
-def run_pass(samples: Samples, params: Parameters, timer: _Timer, depth: int, show: bool) -> PassResult:
-    """Steps 1–3 on one set of per-frame samples."""
-    fit, match = params.fit, params.match
-    p0, s0, w0 = samples.points[0], samples.surface[0], samples.weights[0]
-    start = time.perf_counter()
-    thresholds = Thresholds.from_subject(p0, s0, fit)
-    labels0, ell0 = split_stage(p0, s0, thresholds.t_split, fit, weights=w0)
-    start = timer.add("split", start)
-    labels0, ell0 = merge_stage(p0, s0, labels0, thresholds.t_merge, fit, weights=w0)
-    start = timer.add("merge", start)
+def run_passes(groups: list[Samples], params: Parameters, timer: _Timer, depth: int,
+               show: bool) -> list[PassResult]:
+    """Steps 1–3 on several independent sets of per-frame samples (the remainders
+    of one level of the iterative variant).
 
-    frames = [ell0]
-    labels = [labels0]
-    n = len(ell0)
-    splits = np.zeros(samples.n_frames, int)
-    merges = np.zeros(samples.n_frames, int)
-    raw = np.full(samples.n_frames, n)
-    radii = ell0.radii
-    label = "matching" if depth == 0 else f"matching (part, level {depth})"
-    for t in progress(range(1, samples.n_frames), label, show and depth == 0):
-        pts, surf, wts = samples.points[t], samples.surface[t], samples.weights[t]
-        if len(pts) == 0:
+    Each set gets its own thresholds, split, merge and identification; their
+    ellipsoids are tracked together, each set's voxels only among its own
+    ellipsoids, which gives the same paths as tracking them one by one at a
+    fraction of the per-frame overhead.
+    """
+    fit, match = params.fit, params.match
+    start = time.perf_counter()
+    first = []
+    for g in groups:
+        p0, s0, w0 = g.points[0], g.surface[0], g.weights[0]
+        th = Thresholds.from_subject(p0, s0, fit)
+        lab0, ell0 = split_stage(p0, s0, th.t_split, fit, weights=w0)
+        start = timer.add("split", start)
+        lab0, ell0 = merge_stage(p0, s0, lab0, th.t_merge, fit, weights=w0)
+        start = timer.add("merge", start)
+        first.append((th, lab0, ell0))
+    n_t = groups[0].n_frames
+    label = "matching" if depth == 0 else f"matching (parts, level {depth})"
+    results = []
+    if match.method == "paper":
+        for g, (th, lab0, ell0) in zip(groups, first):
+            results.append(_match_paper(g, th, lab0, ell0, params, label, show and depth == 0))
+    else:
+        results = _track_together(groups, first, params, label, show and depth == 0)
+    start = timer.add("matching", start)
+    out = []
+    for (th, _, _), (paths, labels) in zip(first, results):
+        ident = identify_bodies(paths.centers, paths.counts[0], params.identify)
+        out.append(PassResult(depth=depth, paths=paths, labels=labels, body_of_path=ident.body_of_path,
+                              thresholds=th, t_sp=ident.t_sp, integrals=ident.integrals))
+    timer.add("identification", start)
+    return out
+
+
+def _match_paper(g: Samples, th: Thresholds, lab0, ell0, params: Parameters, label: str, show: bool):
+    """The paper's per-frame split and matching with repairs, for one set."""
+    frames, labels = [ell0], [lab0]
+    n_t = g.n_frames
+    splits = np.zeros(n_t, int)
+    merges = np.zeros(n_t, int)
+    raw = np.full(n_t, len(ell0))
+    for t in progress(range(1, n_t), label, show):
+        if len(g.points[t]) == 0:
             frames.append(frames[-1])
             labels.append(np.zeros(0, np.intp))
             continue
-        if match.method == "paper":
-            lab, ell, raw[t], splits[t], merges[t] = match_frame_paper(
-                pts, surf, frames[-1], thresholds.t_split, fit, match, weights=wts)
-        else:
-            pred = predict(frames[-1], frames[-2] if t > 1 else None, match.velocity_damping)
-            lab, ell = track_frame(pts, surf, pred, fit, match, radii=radii, weights=wts)
+        lab, ell, raw[t], splits[t], merges[t] = match_frame_paper(
+            g.points[t], g.surface[t], frames[-1], th.t_split, params.fit, params.match, weights=g.weights[t])
         frames.append(ell)
         labels.append(lab)
-    paths = Paths.stack(frames, splits, merges, raw)
-    start = timer.add("matching", start)
+    return Paths.stack(frames, splits, merges, raw), labels
 
-    ident = identify_bodies(paths.centers, paths.counts[0], params.identify)
-    timer.add("identification", start)
-    return PassResult(depth=depth, paths=paths, labels=labels, body_of_path=ident.body_of_path,
-                      thresholds=thresholds, t_sp=ident.t_sp, integrals=ident.integrals)
+
+def _track_together(groups: list[Samples], first, params: Parameters, label: str, show: bool):
+    """Track every set's first-frame ellipsoids through the sequence at once."""
+    fit, match = params.fit, params.match
+    sizes = [len(e) for _, _, e in first]
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    ell_group = np.repeat(np.arange(len(groups)), sizes)
+    ell = EllipsoidSet.concatenate([e for _, _, e in first])
+    radii = ell.radii
+    frames = [ell]
+    per_group_labels: list[list[np.ndarray]] = [[lab0] for _, lab0, _ in first]
+    n_t = groups[0].n_frames
+    for t in progress(range(1, n_t), label, show):
+        pts = np.concatenate([g.points[t] for g in groups])
+        surf = np.concatenate([g.surface[t] for g in groups])
+        wts = np.concatenate([g.weights[t] for g in groups])
+        counts = [len(g.points[t]) for g in groups]
+        point_group = np.repeat(np.arange(len(groups)), counts)
+        if len(pts) == 0:
+            frames.append(frames[-1])
+            for lst in per_group_labels:
+                lst.append(np.zeros(0, np.intp))
+            continue
+        pred = predict(frames[-1], frames[-2] if t > 1 else None, match.velocity_damping)
+        lab, new = track_frame(pts, surf, pred, fit, match, radii=radii, weights=wts,
+                               point_group=point_group, ell_group=ell_group)
+        frames.append(new)
+        bounds = np.concatenate([[0], np.cumsum(counts)])
+        for i, lst in enumerate(per_group_labels):
+            lst.append(lab[bounds[i] : bounds[i + 1]] - offsets[i])
+    paths = Paths.stack(frames)
+    out = []
+    for i in range(len(groups)):
+        cols = slice(offsets[i], offsets[i + 1])
+        out.append((Paths(paths.centers[:, cols], paths.axes[:, cols], paths.radii[:, cols],
+                          paths.counts[:, cols], paths.errors[:, cols],
+                          np.zeros(n_t, int), np.zeros(n_t, int), np.full(n_t, sizes[i])),
+                    per_group_labels[i]))
+    return out
 
 
 @dataclass
@@ -297,55 +353,66 @@ class _Body:
 
 
 def discover_bodies(samples: Samples, params: Parameters, timer: _Timer, show: bool):
-    """Steps 1–3 with the iterative variant; returns the passes and final bodies."""
+    """Steps 1–3 with the iterative variant, level by level; returns the passes
+    (the whole subject first) and the final bodies."""
     passes: list[PassResult] = []
     bodies: list[_Body] = []
     total = float(samples.weights[0].sum())
-
-    def recurse(index_sets: list[np.ndarray], depth: int) -> None:
-        sub = samples.subset(index_sets)
-        pr = run_pass(sub, params, timer, depth, show)
-        passes.append(pr)
-        k = len(passes) - 1
-        body = pr.body_of_path
-        n_b = int(body.max()) + 1
-        size = np.bincount(body, weights=pr.paths.counts[0], minlength=n_b)
-        point_body = [body[lab] for lab in pr.labels]
-
-        def keep(b_ids: list[int]) -> None:
-            for b in b_ids:
-                bodies.append(_Body(k, np.flatnonzero(body == b),
-                                    [idx[pb == b] for idx, pb in zip(index_sets, point_body)]))
-
-        if not params.iterative or depth >= params.max_depth or n_b == 1:
-            keep(list(range(n_b)))
-            return
-        largest = int(np.argmax(size))
-        rest = np.flatnonzero(body != largest)
-        # Remainders: the other ellipsoids, grouped by touching in the first frame.
-        comp = _components(sub.points[0], pr.labels[0], rest)
-        mine = np.flatnonzero(body == largest)
-        if params.revisit_largest and mine.size > 1:
-            # Beyond the paper: the largest body is examined on its own too, with
-            # thresholds from its own extent, so a part it swallowed (a head, a
-            # turntable) is not lost for good; parts split in error are joined
-            # again once their motion is known (`mcubed.refinement`).
-            comp = [mine] + comp
-        else:
-            keep([largest])
-        for c in comp:
-            in_c = np.zeros(len(pr.paths.counts[0]), bool)
-            in_c[c] = True
-            sets = [idx[in_c[lab]] for idx, lab in zip(index_sets, pr.labels)]
-            voxels = float(pr.paths.counts[0, c].sum())
-            if voxels < params.min_part_voxels * total or min(len(s) for s in sets) == 0:
-                # Too small (or vanishing) to analyse on its own: keep what this pass found.
-                keep(sorted(set(body[c].tolist())))
-                continue
-            recurse(sets, depth + 1)
-
-    recurse([np.arange(len(p)) for p in samples.points], 0)
+    level = [[np.arange(len(p)) for p in samples.points]]
+    depth = 0
+    while level:
+        results = run_passes([samples.subset(s) for s in level], params, timer, depth, show)
+        next_level = []
+        for index_sets, pr in zip(level, results):
+            passes.append(pr)
+            next_level += _split_pass(pr, len(passes) - 1, index_sets, samples.points[0][index_sets[0]],
+                                      depth, params, total, bodies)
+        level = next_level
+        depth += 1
     return passes, bodies
+
+
+def _split_pass(pr: PassResult, k: int, index_sets, points0: np.ndarray, depth: int, params: Parameters,
+                total: float, bodies: list) -> list:
+    """Keep the bodies a pass found and return the remainders to examine next."""
+    body = pr.body_of_path
+    n_b = int(body.max()) + 1
+    size = np.bincount(body, weights=pr.paths.counts[0], minlength=n_b)
+    point_body = [body[lab] for lab in pr.labels]
+
+    def keep(b_ids) -> None:
+        for b in b_ids:
+            bodies.append(_Body(k, np.flatnonzero(body == b),
+                                [idx[pb == b] for idx, pb in zip(index_sets, point_body)]))
+
+    if not params.iterative or depth >= params.max_depth or n_b == 1:
+        keep(range(n_b))
+        return []
+    largest = int(np.argmax(size))
+    rest = np.flatnonzero(body != largest)
+    # Remainders: the other ellipsoids, grouped by touching in the first frame.
+    comp = _components(points0, pr.labels[0], rest)
+    mine = np.flatnonzero(body == largest)
+    if params.revisit_largest and mine.size > 1:
+        # Beyond the paper: the largest body is examined on its own too, with
+        # thresholds from its own extent, so a part it swallowed (a head, a
+        # turntable) is not lost for good; parts split in error are joined again
+        # once their motion is known (`mcubed.refinement`).
+        comp = [mine] + comp
+    else:
+        keep([largest])
+    out = []
+    for c in comp:
+        in_c = np.zeros(len(pr.paths.counts[0]), bool)
+        in_c[c] = True
+        sets = [idx[in_c[lab]] for idx, lab in zip(index_sets, pr.labels)]
+        voxels = float(pr.paths.counts[0, c].sum())
+        if voxels < params.min_part_voxels * total or min(len(s) for s in sets) == 0:
+            # Too small (or vanishing) to analyse on its own: keep what this pass found.
+            keep(sorted(set(body[c].tolist())))
+            continue
+        out.append(sets)
+    return out
 
 
 def _components(points: np.ndarray, labels: np.ndarray, ids: np.ndarray) -> list[np.ndarray]:
