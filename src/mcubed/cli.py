@@ -1,0 +1,657 @@
+"""The ``mcubed`` command line: ``run``, ``demo`` and ``evaluate``.
+
+Every error caused by the input or the options (`mcubed.errors.McubedError`,
+including bad option values) is printed as one line ``mcubed: error: ...`` on
+stderr with exit status 2; an interrupt prints one line and exits with 130; any
+other exception is a bug and is reported in one line with exit status 1
+(``--debug`` shows the traceback). Outputs are only created once the input has
+been validated, and each output folder is written atomically, so a failed or
+interrupted command never leaves a partial folder behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import textwrap
+import time
+import traceback
+from dataclasses import replace
+from pathlib import Path
+from typing import Callable, Sequence
+
+from . import __version__
+from .errors import McubedError, ParameterError
+
+PROG = "mcubed"
+#: Stages of `mcubed.pipeline.run` in the order they happen (for the summary).
+STAGE_ORDER = ("surface", "split", "merge", "matching", "identification", "registration",
+               "skeleton", "labelling")
+#: What a result folder written by `mcubed.export.write_result` holds.
+RESULT_FILES = frozenset({"motion.npz", "ellipsoids.npz", "skeleton.bvh"})
+#: What a demo subject folder holds.
+DEMO_FILES = frozenset({"volumes.npz", "ground_truth.npz", "evaluation.json", "result"})
+DEMO_DEFAULT_SUBJECTS = ("human", "robot_arm", "quadruped")
+DEMO_DEFAULT_RESOLUTION = 128
+DEMO_DEFAULT_FRAMES = 60
+
+
+class UsageError(McubedError):
+    """A command line that argparse rejects (unknown option, bad value, ...)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one-line `UsageError` exceptions."""
+
+    def error(self, message: str):  # type: ignore[override]
+        sub = self.prog.split(" ", 1)[1] if " " in self.prog else ""
+        hint = f"see '{PROG} {sub} --help'" if sub else f"see '{PROG} --help'"
+        raise UsageError(f"{message} ({hint})")
+
+
+# --------------------------------------------------------------------------- option types
+
+
+def _number(kind: Callable, text: str, name: str):
+    try:
+        value = kind(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{name} must be {'an integer' if kind is int else 'a number'}, got {text!r}") from None
+    if isinstance(value, float) and not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{name} must be finite, got {text!r}")
+    return value
+
+
+def _fraction(text: str) -> float:
+    v = _number(float, text, "value")
+    if not 0.0 < v < 1.0:
+        raise argparse.ArgumentTypeError(f"must be between 0 and 1 (exclusive), got {text}")
+    return v
+
+
+def _positive(text: str) -> float:
+    v = _number(float, text, "value")
+    if not v > 0.0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    return v
+
+
+def _non_negative(text: str) -> float:
+    v = _number(float, text, "value")
+    if v < 0.0:
+        raise argparse.ArgumentTypeError(f"must not be negative, got {text}")
+    return v
+
+
+def _int_at_least(low: int, high: int | None = None) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        v = _number(int, text, "value")
+        if v < low or (high is not None and v > high):
+            span = f"at least {low}" if high is None else f"between {low} and {high}"
+            raise argparse.ArgumentTypeError(f"must be an integer {span}, got {text}")
+        return v
+
+    parse.__name__ = "integer"
+    return parse
+
+
+def _subject_list(text: str) -> list[str]:
+    from .synth.subjects import SUBJECTS
+
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError("give at least one subject")
+    unknown = [s for s in names if s not in SUBJECTS]
+    if unknown:
+        raise argparse.ArgumentTypeError(
+            f"unknown subject {unknown[0]!r} (choose from {', '.join(SUBJECTS)})")
+    return list(dict.fromkeys(names))  # drop repeats, keep order
+
+
+# --------------------------------------------------------------------------- parser
+
+_RUN_EXAMPLES = """\
+examples:
+  mcubed run volumes.npz --out result/
+  mcubed run frames/ --out result/                # folder of .npy frames + grid.json
+  mcubed run volumes.npz --out result/ --matching paper --grouping seed --curve paper
+  mcubed run volumes.npz --out result/ --split-fraction 0.02 --no-iterative --json
+
+INPUT is an .npz with occupancy [T, X, Y, Z] (bool or integer), origin [3],
+voxel_size and optional fps and up, or a folder of per-frame .npy volumes with a
+grid.json holding the same metadata (see the README, "Input contract").
+DIR receives motion.npz, ellipsoids.npz and skeleton.bvh; it is written
+atomically (complete or not at all) and replaces an earlier result in DIR.
+"""
+
+_DEMO_EXAMPLES = """\
+examples:
+  mcubed demo                                   # human, robot_arm, quadruped into out/demo
+  mcubed demo --subjects human --resolution 96 --frames 40
+  mcubed demo --out /tmp/demo --json
+
+For each subject, DIR/<subject>/ receives volumes.npz (the input),
+ground_truth.npz, result/ (motion.npz, ellipsoids.npz, skeleton.bvh, as written
+by 'mcubed run') and evaluation.json (as printed by 'mcubed evaluate --json').
+Each subject folder is written atomically.
+"""
+
+_EVALUATE_EXAMPLES = """\
+examples:
+  mcubed evaluate out/demo/human/result out/demo/human/ground_truth.npz
+  mcubed evaluate result/motion.npz ground_truth.npz --json
+
+OUT is a result folder (or its motion.npz); GROUND_TRUTH is a ground_truth.npz
+as written by 'mcubed demo' (the synthetic generators).
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``mcubed`` argument parser with its subcommands."""
+    from .pipeline import Parameters
+
+    d = Parameters()  # the defaults quoted in --help
+    common = _Parser(add_help=False)
+    common.add_argument("--debug", action="store_true",
+                        help="show the traceback of an error")
+
+    parser = _Parser(
+        prog=PROG,
+        description=textwrap.fill(
+            "Marker-free model reconstruction and motion tracking from 3D voxel data "
+            "(the M³ method and beyond): finds a subject's rigid bodies, skeleton and "
+            "motion in a sequence of voxel volumes, with no body model given."),
+        epilog="Run 'mcubed COMMAND --help' for the options and examples of a command.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        parents=[common],
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    # ---- run
+    run = sub.add_parser(
+        "run", parents=[common], formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="find bodies, skeleton and motion in a volume sequence",
+        description=textwrap.fill(
+            "Run the pipeline (steps 1-4) on a voxel-volume sequence and write "
+            "motion.npz, ellipsoids.npz and skeleton.bvh, then print a summary."),
+        epilog=_RUN_EXAMPLES,
+    )
+    run.add_argument("input", metavar="INPUT", help=".npz volume sequence or folder of .npy frames")
+    run.add_argument("--out", "-o", metavar="DIR", required=True, help="output folder")
+    _add_output_flags(run)
+    fit = run.add_argument_group("step 1: ellipsoid fitting (split and merge stages)")
+    fit.add_argument("--split-fraction", type=_fraction, metavar="F",
+                     help=f"T_split as a fraction of the subject's largest radius (default {d.fit.split_fraction:g})")
+    fit.add_argument("--merge-fraction", type=_fraction, metavar="F",
+                     help="T_merge as the same fraction (default: the split fraction)")
+    fit.add_argument("--min-error-voxels", type=_non_negative, metavar="V",
+                     help=f"lower bound of both thresholds, voxels (default {d.fit.min_error_voxels:g})")
+    fit.add_argument("--max-levels", type=_int_at_least(0, 20), metavar="N",
+                     help=f"deepest level of the split tree (default {d.fit.max_levels}; the paper: about 7)")
+    fit.add_argument("--min-points", type=_int_at_least(1), metavar="N",
+                     help=f"shells with fewer than twice this many voxels are not split (default {d.fit.min_points})")
+    fit.add_argument("--surface-fit", action="store_true",
+                     help="fit the moments to surface voxels as the paper does "
+                          "(default: to the solid voxels of each piece)")
+    match = run.add_argument_group("step 2: ellipsoid matching")
+    match.add_argument("--matching", choices=("track", "paper"),
+                       help="'track' (default): partition each frame with the previous "
+                            "ellipsoids; 'paper': split every frame and match, with the "
+                            "duplicate-split and missing-merge repairs")
+    match.add_argument("--match-iterations", type=_int_at_least(1, 100), metavar="N",
+                       help=f"partition/refit rounds per frame for 'track' (default {d.match.iterations})")
+    ident = run.add_argument_group("step 3: body-part identification")
+    ident.add_argument("--grouping", choices=("linkage", "seed"),
+                       help="'linkage' (default): average linkage on the rigidity integrals; "
+                            "'seed': the paper's seed strategy")
+    ident.add_argument("--curve", choices=("distance", "paper"),
+                       help="'distance' (default): distance curves between paths; "
+                            "'paper': curves between mean-subtracted paths")
+    ident.add_argument("--noise-factor", type=_positive, metavar="K",
+                       help=f"T_sp as a multiple of the estimated path noise (default {d.identify.noise_factor:g})")
+    ident.add_argument("--t-sp", type=_positive, metavar="V",
+                       help="fixed T_sp in voxels, instead of the one from the statistics")
+    ident.add_argument("--no-iterative", action="store_true",
+                       help="one pass of steps 1-3 (default: repeat them on each remainder "
+                            "after removing the largest body)")
+    ident.add_argument("--max-depth", type=_int_at_least(0, 20), metavar="N",
+                       help=f"deepest level of that repetition (default {d.max_depth})")
+    ident.add_argument("--no-refine", action="store_true",
+                       help="skip the search for bodies identification missed")
+    skel = run.add_argument_group("step 4: skeleton")
+    skel.add_argument("--joints", choices=("motion", "paper"),
+                      help="'motion' (default): joints fixed in both bodies, from their motion; "
+                           "'paper': per-frame joints by axis growing")
+    if hasattr(d, "workers"):
+        perf = run.add_argument_group("performance")
+        perf.add_argument("--workers", type=_int_at_least(1, 1024), metavar="N",
+                          help="threads for the per-frame stages (default: all cores); "
+                               "results do not depend on it")
+    run.set_defaults(func=cmd_run)
+
+    # ---- demo
+    demo = sub.add_parser(
+        "demo", parents=[common], formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="render the built-in subjects, run the pipeline and score it",
+        description=textwrap.fill(
+            "Render built-in procedural subjects as voxel volumes with ground truth, "
+            "run the pipeline on each with its default parameters, write the results "
+            "and print how they score against the ground truth. Needs nothing but the "
+            "package."),
+        epilog=_DEMO_EXAMPLES,
+    )
+    demo.add_argument("--out", "-o", metavar="DIR", default=os.path.join("out", "demo"),
+                      help="output folder (default: out/demo)")
+    demo.add_argument("--subjects", type=_subject_list, metavar="LIST",
+                      default=list(DEMO_DEFAULT_SUBJECTS),
+                      help="comma-separated subjects (default: human,robot_arm,quadruped)")
+    demo.add_argument("--resolution", type=_int_at_least(16, 512), metavar="N",
+                      default=DEMO_DEFAULT_RESOLUTION,
+                      help=f"voxels along each axis (default {DEMO_DEFAULT_RESOLUTION})")
+    demo.add_argument("--frames", type=_int_at_least(2, 100000), metavar="N",
+                      default=DEMO_DEFAULT_FRAMES,
+                      help=f"frames per subject (default {DEMO_DEFAULT_FRAMES}, at 25 fps)")
+    demo.add_argument("--seed", type=_int_at_least(0), metavar="N", default=0,
+                      help="varies the subjects' motion (default 0)")
+    _add_output_flags(demo)
+    demo.set_defaults(func=cmd_demo)
+
+    # ---- evaluate
+    ev = sub.add_parser(
+        "evaluate", parents=[common], formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="score a result against ground truth",
+        description=textwrap.fill(
+            "Score a result against the ground truth of a synthetic sequence: joints "
+            "found within 5 voxels after optimal matching, joint errors, segmentation "
+            "purity/coverage/F, bone-length variation."),
+        epilog=_EVALUATE_EXAMPLES,
+    )
+    ev.add_argument("result", metavar="OUT", help="result folder or its motion.npz")
+    ev.add_argument("ground_truth", metavar="GROUND_TRUTH", help="ground_truth.npz")
+    ev.add_argument("--json", action="store_true", help="print the figures as JSON")
+    ev.set_defaults(func=cmd_evaluate)
+    return parser
+
+
+def _add_output_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("output")
+    g.add_argument("--quiet", "-q", action="store_true",
+                   help="no progress bars and no printed summary (with --json: only the JSON)")
+    g.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+
+
+def parameters_from_args(args: argparse.Namespace):
+    """`Parameters` from the defaults and the options given."""
+    from .pipeline import Parameters
+
+    p = Parameters()
+    fit = {k: v for k, v in {
+        "split_fraction": args.split_fraction,
+        "merge_fraction": args.merge_fraction,
+        "min_error_voxels": args.min_error_voxels,
+        "max_levels": args.max_levels,
+        "min_points": args.min_points,
+    }.items() if v is not None}
+    if args.surface_fit:
+        fit["solid"] = False
+    match = {k: v for k, v in {"method": args.matching, "iterations": args.match_iterations}.items()
+             if v is not None}
+    ident = {k: v for k, v in {"grouping": args.grouping, "curve": args.curve,
+                               "noise_factor": args.noise_factor, "t_sp": args.t_sp}.items()
+             if v is not None}
+    top = {}
+    if args.joints is not None:
+        top["joints"] = args.joints
+    if args.no_iterative:
+        top["iterative"] = False
+    if args.max_depth is not None:
+        top["max_depth"] = args.max_depth
+    if getattr(args, "workers", None) is not None:
+        top["workers"] = args.workers
+    if args.no_refine:
+        top["refine"] = replace(p.refine, enabled=False)
+    p = replace(p, fit=replace(p.fit, **fit), match=replace(p.match, **match),
+                identify=replace(p.identify, **ident), **top)
+    p.validate()
+    return p
+
+
+# --------------------------------------------------------------------------- output folders
+
+
+def check_output_folder(path: Path, allowed: frozenset[str], what: str) -> None:
+    """Refuse, before any work, an output location that cannot or must not be replaced.
+
+    The output folder is replaced as a whole when the new one is complete, so it
+    must not be a file, must not hold anything but an earlier output (``allowed``
+    names; hidden leftovers of interrupted writes are ignored), and its nearest
+    existing ancestor must be writable.
+    """
+    if path.exists() or path.is_symlink():
+        if not path.is_dir():
+            raise McubedError(f"{path}: exists and is not a folder")
+        others = sorted(p.name for p in path.iterdir()
+                        if p.name not in allowed and not p.name.startswith("."))
+        if others:
+            raise McubedError(
+                f"{path}: folder holds files that are not {what} ({', '.join(others[:3])}"
+                f"{', ...' if len(others) > 3 else ''}); choose an empty or new folder")
+        if not os.access(path.parent if str(path.parent) else ".", os.W_OK):
+            raise McubedError(f"{path.parent}: folder is not writable")
+        return
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise McubedError(f"{parent}: exists and is not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise McubedError(f"{parent}: folder is not writable")
+
+
+def _same_or_inside(a: Path, b: Path) -> bool:
+    """Whether ``a`` is ``b`` or inside it (after resolving links)."""
+    try:
+        a, b = a.resolve(), b.resolve()
+    except OSError:
+        return False
+    return a == b or b in a.parents
+
+
+# --------------------------------------------------------------------------- summaries
+
+
+def _stage_rows(timings: dict[str, float]) -> list[str]:
+    known = [s for s in STAGE_ORDER if s in timings]
+    return known + sorted(s for s in timings if s not in STAGE_ORDER)
+
+
+def run_summary(result, input_path: Path, out_dir: Path, read_seconds: float,
+                run_seconds: float, write_seconds: float) -> dict:
+    """The figures ``mcubed run`` prints, as a JSON-able dict."""
+    n = result.n_frames
+    grid = result.grid
+    parents = [int(p) for p in result.joint_parents]
+    names = list(result.joint_names)
+    stages = {s: {"seconds": float(result.timings[s]),
+                  "ms_per_frame": 1000.0 * float(result.timings[s]) / n}
+              for s in _stage_rows(result.timings)}
+    total = read_seconds + run_seconds + write_seconds
+    return {
+        "input": str(input_path),
+        "output": str(out_dir),
+        "files": sorted(RESULT_FILES),
+        "frames": n,
+        "grid_shape": list(grid.shape),
+        "voxel_size": grid.voxel_size,
+        "fps": grid.fps,
+        "n_bodies": result.n_bodies,
+        "bodies": list(result.body_names),
+        "n_joints": len(names),
+        "joints": [{"name": names[j], "body": result.body_names[j],
+                    "parent": names[parents[j]] if parents[j] >= 0 else None}
+                   for j in range(len(names))],
+        "stages": stages,
+        "pipeline_seconds": run_seconds,
+        "read_seconds": read_seconds,
+        "write_seconds": write_seconds,
+        "total_seconds": total,
+        "total_ms_per_frame": 1000.0 * total / n,
+    }
+
+
+def format_run_summary(s: dict) -> str:
+    """Human-readable form of `run_summary`."""
+    shape = "×".join(str(v) for v in s["grid_shape"])
+    lines = [
+        f"{s['input']}: {s['frames']} frames of {shape} voxels "
+        f"(voxel size {s['voxel_size']:g}, {s['fps']:g} fps)",
+        f"wrote {s['output']}/ ({', '.join(s['files'])})",
+        "",
+        f"bodies  {s['n_bodies']}",
+        f"joints  {s['n_joints']} (joint <- parent joint)",
+    ]
+    width = max(len(j["name"]) for j in s["joints"]) if s["joints"] else 4
+    for j in s["joints"]:
+        lines.append(f"  {j['name']:<{width}}  " + (f"<- {j['parent']}" if j["parent"] else "(root)"))
+    lines += ["", f"{'time per stage':<16}{'s':>9}{'ms/frame':>11}"]
+    n = s["frames"]
+
+    def row(label: str, seconds: float) -> str:
+        return f"  {label:<14}{seconds:9.2f}{1000.0 * seconds / n:11.1f}"
+
+    lines.append(row("reading", s["read_seconds"]))
+    for stage, v in s["stages"].items():
+        lines.append(row(stage, v["seconds"]))
+    lines.append(row("writing", s["write_seconds"]))
+    lines.append(row("total", s["total_seconds"]))
+    return "\n".join(lines)
+
+
+def _print_json(data) -> None:
+    json.dump(data, sys.stdout, indent=2, default=_json_default)
+    sys.stdout.write("\n")
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+# --------------------------------------------------------------------------- commands
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .export import write_result
+    from .pipeline import run
+    from .volumes import open_volumes
+
+    params = parameters_from_args(args)
+    input_path = Path(args.input)
+    out_dir = Path(args.out)
+    # Everything is checked before the (long) run and before anything is created.
+    check_output_folder(out_dir, RESULT_FILES, "an mcubed result")
+    if input_path.exists() and _same_or_inside(input_path, out_dir):
+        raise McubedError(f"{out_dir}: the output folder would replace the input {input_path}")
+    start = time.perf_counter()
+    volumes = open_volumes(input_path)
+    read_seconds = time.perf_counter() - start
+    start = time.perf_counter()
+    result = run(volumes, params, show_progress=not args.quiet)
+    run_seconds = time.perf_counter() - start
+    start = time.perf_counter()
+    write_result(result, out_dir)
+    write_seconds = time.perf_counter() - start
+    summary = run_summary(result, input_path, out_dir, read_seconds, run_seconds, write_seconds)
+    if args.json:
+        _print_json(summary)
+    elif not args.quiet:
+        print(format_run_summary(summary))
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .evaluate import evaluate, evaluation_dict, format_evaluation
+
+    ev = evaluate(args.result, args.ground_truth)
+    if args.json:
+        _print_json(evaluation_dict(ev))
+    else:
+        print(format_evaluation(ev))
+    return 0
+
+
+def demo_subject(name: str, out_dir: Path, resolution: int, frames: int, seed: int,
+                 show_progress: bool) -> dict:
+    """Render, run, write and score one built-in subject into ``out_dir`` (atomically).
+
+    Returns the figures of the demo summary (JSON-able).
+    """
+    from .evaluate import evaluate, evaluation_dict
+    from .export import write_result
+    from .output import atomic_directory, atomic_file
+    from .pipeline import run
+    from .synth.render import write_sequence
+    from .synth.subjects import SUBJECTS
+    from .volumes import open_volumes
+
+    start = time.perf_counter()
+    seq = SUBJECTS[name](n_frames=frames, seed=seed)
+    with atomic_directory(out_dir) as tmp:
+        volumes_path, gt_path = write_sequence(seq, tmp, resolution=resolution)
+        render_seconds = time.perf_counter() - start
+        volumes = open_volumes(volumes_path)
+        start = time.perf_counter()
+        result = run(volumes, show_progress=show_progress)
+        run_seconds = time.perf_counter() - start
+        write_result(result, tmp / "result")
+        ev = evaluate(tmp / "result", gt_path)
+        ev.result = str(out_dir / "result" / "motion.npz")
+        ev.ground_truth = str(out_dir / "ground_truth.npz")
+        evd = evaluation_dict(ev)
+        with atomic_file(tmp / "evaluation.json") as f:
+            f.write_text(json.dumps(evd, indent=2) + "\n")
+        n_voxels = int(volumes.frame(0).sum())
+    return {
+        "subject": name,
+        "output": str(out_dir),
+        "frames": result.n_frames,
+        "resolution": resolution,
+        "voxel_size": result.grid.voxel_size,
+        "voxels_frame0": n_voxels,
+        "bodies": result.n_bodies,
+        "true_bodies": ev.n_true_bodies,
+        "joints_found": ev.n_found,
+        "joints_true": ev.n_gt_joints,
+        "key_found": ev.n_key_found,
+        "key_true": ev.n_key_joints,
+        "missed": list(ev.missed),
+        "mean_error_voxels": ev.mean_error_voxels,
+        "mean_error_m": ev.mean_error_world,
+        "f_measure": ev.f_measure,
+        "bone_cv_median_pct": ev.bone_cv_median_pct,
+        "render_seconds": render_seconds,
+        "pipeline_seconds": run_seconds,
+        "pipeline_ms_per_frame": 1000.0 * run_seconds / result.n_frames,
+        "stages": {s: float(v) for s, v in result.timings.items()},
+    }
+
+
+def format_demo_row(r: dict) -> str:
+    def f(v, spec=".2f"):
+        return "n/a" if v is None else format(v, spec)
+
+    missed = f"  missed: {', '.join(r['missed'])}" if r["missed"] else ""
+    return (
+        f"{r['subject']:<10} bodies {r['bodies']:2d} (true {r['true_bodies']:2d})  "
+        f"joints found {r['joints_found']}/{r['joints_true']}  key {r['key_found']}/{r['key_true']}  "
+        f"mean error {f(r['mean_error_voxels'])} voxels = {f(r['mean_error_m'], '.3f')} m  "
+        f"segmentation F {f(r['f_measure'], '.3f')}  "
+        f"time {r['pipeline_seconds']:.1f} s ({r['pipeline_ms_per_frame']:.0f} ms/frame)"
+        f"{missed}"
+    )
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    # The demo folder itself may hold anything of earlier demos (other subjects);
+    # each subject folder is replaced as a whole, so it must hold only a demo's files.
+    if out.exists() and not out.is_dir():
+        raise McubedError(f"{out}: exists and is not a folder")
+    for name in args.subjects:
+        check_output_folder(out / name, DEMO_FILES, "an mcubed demo")
+    start = time.perf_counter()
+    rows = []
+    quiet_text = args.quiet or args.json
+    if not quiet_text:
+        print(f"mcubed demo: {', '.join(args.subjects)} at {args.resolution}³ voxels, "
+              f"{args.frames} frames each -> {out}/", flush=True)
+    for name in args.subjects:
+        args.interrupt_note = (f"{out / name} was not written"
+                               + (f"; finished subjects are in {out}" if rows else ""))
+        row = demo_subject(name, out / name, args.resolution, args.frames, args.seed,
+                           show_progress=not args.quiet)
+        rows.append(row)
+        if not quiet_text:
+            print(format_demo_row(row), flush=True)
+    total = time.perf_counter() - start
+    if args.json:
+        _print_json({"output": str(out), "resolution": args.resolution, "frames": args.frames,
+                     "subjects": rows, "total_seconds": total})
+    elif not args.quiet:
+        print(f"total {total:.1f} s; results in {out}/<subject>/result/, scores in "
+              f"{out}/<subject>/evaluation.json (mcubed evaluate {out}/{args.subjects[0]}/result "
+              f"{out}/{args.subjects[0]}/ground_truth.npz)")
+    return 0
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split()) or "(no message)"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``mcubed`` command line; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    for stream in (sys.stdout, sys.stderr):
+        # A terminal or pipe that cannot show "³" or "×" must not turn a result
+        # into an internal error.
+        if hasattr(stream, "reconfigure"):
+            try:
+                stream.reconfigure(errors="replace")
+            except (ValueError, OSError):
+                pass
+    parser = build_parser()
+    args: argparse.Namespace | None = None
+    try:
+        try:
+            args = parser.parse_args(argv)
+        except SystemExit as exc:  # --help and --version
+            return int(exc.code or 0) if not isinstance(exc.code, str) else 2
+        if getattr(args, "func", None) is None:
+            parser.print_help(sys.stderr)
+            return 2
+        # (--debug before the command is shadowed by the subcommand's default.)
+        debug = debug or args.debug
+        return int(args.func(args) or 0)
+    except McubedError as exc:
+        if debug:
+            traceback.print_exc()
+        print(f"{PROG}: error: {_one_line(exc)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        if debug:
+            traceback.print_exc()
+        note = getattr(args, "interrupt_note", "no output written")
+        print(f"{PROG}: interrupted; {note}", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        # The reader of stdout went away (e.g. '| head'): not an error of ours.
+        try:
+            sys.stdout = open(os.devnull, "w")
+        except OSError:
+            pass
+        return 1
+    except Exception as exc:  # a bug: one line, the traceback only on request
+        if debug:
+            traceback.print_exc()
+        print(f"{PROG}: internal error: {type(exc).__name__}: {_one_line(exc)} "
+              f"(run with --debug for the traceback)", file=sys.stderr)
+        return 1
+
+
+__all__ = ["ParameterError", "UsageError", "build_parser", "main", "parameters_from_args"]

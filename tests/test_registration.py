@@ -1,0 +1,182 @@
+"""Rigid registration of body templates to voxel surfaces by ICP (mcubed.registration)."""
+
+from __future__ import annotations
+
+import inspect
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from analytic import axis_angle, rotation_angle_deg
+from mcubed.bodies import BodyMotion
+from mcubed.registration import RegistrationParameters, Templates, register_frame, register_sequence, rodrigues
+from mcubed.surface import frame_voxels
+
+# register_frame takes the frame's surface voxels, or (newer) their search tree; and
+# register_sequence a list of them, or (newer) a FrameSurfaces: test whichever is there.
+_TAKES_TREE = "tree" in inspect.signature(register_frame).parameters
+
+
+def _target(points: np.ndarray):
+    return cKDTree(points) if _TAKES_TREE else points
+
+
+def _targets(points: list[np.ndarray]):
+    if _TAKES_TREE:
+        from mcubed.registration import FrameSurfaces
+
+        return FrameSurfaces(points)
+    return points
+
+
+SHAPE = (72, 72, 72)
+CENTRE = np.array([36.0, 36.0, 36.0])
+
+
+def _object(x: np.ndarray, offset) -> np.ndarray:
+    """An asymmetric solid (a box, an ellipsoid bump and a rod) at reference points ``x``."""
+    d = x - CENTRE - np.asarray(offset, float)
+    box = np.all(np.abs(d) <= [11.0, 7.0, 5.0], axis=-1)
+    bump = (((d - [4.0, 7.0, 2.0]) / [6.0, 5.0, 4.0]) ** 2).sum(-1) <= 1.0
+    rod = (np.abs(d[..., 0] + 8.0) <= 2.5) & (np.abs(d[..., 1] + 3.0) <= 2.5) & (d[..., 2] >= 0) & (d[..., 2] <= 14)
+    return box | bump | rod
+
+
+def _voxelise(poses) -> np.ndarray:
+    """Occupancy of objects moved by ``poses`` [(R, t, offset)]: x = R x0 + t."""
+    ijk = np.indices(SHAPE).reshape(3, -1).T.astype(float)
+    occ = np.zeros(len(ijk), bool)
+    for rot, trans, offset in poses:
+        ref = (ijk - trans) @ rot  # R^T (x - t), row-wise
+        occ |= _object(ref, offset)
+    return occ.reshape(SHAPE)
+
+
+def _templates(reference: np.ndarray, labels_of) -> tuple[Templates, np.ndarray]:
+    fv = frame_voxels(reference)
+    pts = fv.occupied[fv.surface].astype(float)
+    labels = labels_of(pts)
+    return Templates.from_labels(pts, fv.surface_normals(), labels, int(labels.max()) + 1, 400), pts
+
+
+def _about_centre(rot: np.ndarray, shift) -> np.ndarray:
+    """Translation of the rigid motion that turns by ``rot`` about CENTRE and then shifts."""
+    return CENTRE - rot @ CENTRE + np.asarray(shift, float)
+
+
+def _point_error(r1, t1, r2, t2, pts) -> float:
+    return float(np.linalg.norm(pts @ r1.T + t1 - (pts @ r2.T + t2), axis=1).max())
+
+
+@pytest.fixture(scope="module")
+def one_body():
+    reference = _voxelise([(np.eye(3), np.zeros(3), (0, 0, 0))])
+    return _templates(reference, lambda p: np.zeros(len(p), int))
+
+
+def _register(tpl, rot, trans, r0, t0, iterations=25):
+    moved = frame_voxels(_voxelise([(rot, trans, (0, 0, 0))]))
+    target = moved.occupied[moved.surface].astype(float)
+    r, t, residual = register_frame(tpl, _target(target), r0[None], t0[None],
+                                    RegistrationParameters(iterations=iterations))
+    return r[0], t[0], residual[0]
+
+
+@pytest.mark.parametrize("axis, degrees, shift", [
+    ([0.0, 0.0, 1.0], 8.0, [1.5, -1.0, 0.7]),
+    ([1.0, 1.0, 0.3], 6.0, [-2.0, 0.5, 1.2]),
+    ([0.2, 1.0, -0.4], 10.0, [0.3, 0.3, -1.8]),
+])
+@pytest.mark.parametrize("start_degrees, start_shift", [(3.0, [1.0, 1.0, -0.5]), (6.0, [2.0, -2.0, 1.0])])
+def test_icp_recovers_a_known_rigid_transform(one_body, axis, degrees, shift, start_degrees, start_shift):
+    tpl, pts = one_body
+    rot = axis_angle(axis, degrees)
+    trans = _about_centre(rot, shift)
+    # Start from a pose a few degrees and voxels off (the ellipsoid pose in the pipeline).
+    r0 = axis_angle([1.0, -0.5, 0.2], start_degrees) @ rot
+    t0 = _about_centre(r0, np.asarray(shift) + start_shift)
+    assert _point_error(r0, t0, rot, trans, pts) > 1.9
+    r, t, residual = _register(tpl, rot, trans, r0, t0)
+    assert rotation_angle_deg(r @ rot.T) < 1.5
+    assert _point_error(r, t, rot, trans, pts) < 0.5  # every template voxel within half a voxel
+    assert residual < 0.6
+    # The same pose as from the true one: the start does not matter.
+    r_true, t_true, _ = _register(tpl, rot, trans, rot, trans)
+    assert _point_error(r, t, r_true, t_true, pts) < 0.1
+
+
+def test_icp_recovers_a_whole_voxel_translation_exactly(one_body):
+    tpl, pts = one_body
+    trans = np.array([2.0, -1.0, 3.0])
+    r0 = axis_angle([0.3, 1.0, 0.0], 4.0)
+    r, t, residual = _register(tpl, np.eye(3), trans, r0, _about_centre(r0, trans + [1.0, -0.5, 0.5]))
+    assert _point_error(r, t, np.eye(3), trans, pts) < 0.01
+    assert residual < 0.01
+
+
+def test_sub_voxel_motion_stays_within_a_voxel(one_body):
+    """A 3° turn moves this object's voxels by less than one voxel: its voxel surface
+    barely changes, so the motion is only determined to within about a voxel."""
+    tpl, pts = one_body
+    rot = axis_angle([0.0, 1.0, 0.5], 3.0)
+    trans = _about_centre(rot, [0.8, 0.0, 0.4])
+    r, t, _ = _register(tpl, rot, trans, np.eye(3), np.zeros(3))
+    assert _point_error(r, t, rot, trans, pts) < 1.0
+
+
+def test_identity_is_kept_on_the_reference_frame():
+    reference = _voxelise([(np.eye(3), np.zeros(3), (0, 0, 0))])
+    tpl, pts = _templates(reference, lambda p: np.zeros(len(p), int))
+    fv = frame_voxels(reference)
+    r, t, residual = register_frame(tpl, _target(fv.occupied[fv.surface].astype(float)), np.eye(3)[None],
+                                    np.zeros((1, 3)), RegistrationParameters(iterations=10))
+    assert _point_error(r[0], t[0], np.eye(3), np.zeros(3), pts) < 0.05
+    assert residual[0] < 0.05
+
+
+def test_two_bodies_in_one_frame_and_a_sequence():
+    """Two separate objects, each with its own motion, registered together over frames."""
+    offsets = ([-16.0, -14.0, -12.0], [14.0, 16.0, 14.0])
+
+    def labels_of(p):
+        return (p[:, 0] > CENTRE[0]).astype(int)
+
+    reference = _voxelise([(np.eye(3), np.zeros(3), o) for o in offsets])
+    tpl, pts = _templates(reference, labels_of)
+    assert tpl.n_bodies == 2 and np.all(np.diff(tpl.body) >= 0)
+    truth_r = np.tile(np.eye(3), (4, 2, 1, 1))
+    truth_t = np.zeros((4, 2, 3))
+    targets = []
+    for k in range(4):
+        poses = []
+        for b, o in enumerate(offsets):
+            rot = axis_angle([b, 1.0, 0.5], (6.0 + 3 * b) * k)
+            c = CENTRE + np.asarray(o)
+            trans = c - rot @ c + np.array([0.8, -0.5 * b, 0.4]) * k
+            truth_r[k, b], truth_t[k, b] = rot, trans
+            poses.append((rot, trans, o))
+        fv = frame_voxels(_voxelise(poses))
+        targets.append(fv.occupied[fv.surface].astype(float))
+    # Start every frame from the previous frame's true pose (a lagging prediction).
+    start = BodyMotion(np.concatenate([truth_r[:1], truth_r[:-1]]), np.concatenate([truth_t[:1], truth_t[:-1]]))
+    motion, residuals = register_sequence(tpl, _targets(targets), start, RegistrationParameters(iterations=20))
+    assert motion.rotations[0] == pytest.approx(truth_r[0])  # the reference frame is untouched
+    lab = labels_of(pts)
+    for k in range(1, 4):
+        for b in range(2):
+            mine = pts[lab == b]
+            err = _point_error(motion.rotations[k, b], motion.translations[k, b],
+                               truth_r[k, b], truth_t[k, b], mine)
+            assert err < 0.5, (k, b, err)
+    assert residuals.shape == (4, 2) and np.all(residuals[1:] < 0.6)
+
+
+def test_rodrigues_matches_axis_angle():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        axis = rng.normal(size=3)
+        angle = rng.uniform(0, 170)
+        omega = np.deg2rad(angle) * axis / np.linalg.norm(axis)
+        assert rodrigues(omega) == pytest.approx(axis_angle(axis, angle))
+    assert rodrigues(np.zeros((2, 3))) == pytest.approx(np.stack([np.eye(3)] * 2))
