@@ -116,6 +116,7 @@ def refine_reference_labels(
     n_bodies: int,
     reach: float = 6.0,
     margin: float = 0.05,
+    joint_planes: list[tuple[int, int, np.ndarray, np.ndarray]] | None = None,
 ) -> np.ndarray:
     """Relabel reference voxels by which nearby body's motion keeps them inside.
 
@@ -134,6 +135,12 @@ def refine_reference_labels(
     margin : float
         Bodies whose scores (fraction of frames in which they keep the voxel
         inside) are within this of the best are tied.
+    joint_planes : list of (parent, child, joint, normal), optional
+        Once the skeleton is known: a voxel tied between a parent and its child
+        goes to the child when it lies beyond the plane through their joint
+        orthogonal to ``normal`` (the direction from the joint into the child),
+        to the parent otherwise. Near a joint both motions keep a voxel inside,
+        and the joint is where one body ends and the other begins.
 
     Returns
     -------
@@ -167,6 +174,17 @@ def refine_reference_labels(
     out = np.argmax(score, axis=1)
     core = n_tied == 1
     ambiguous = np.flatnonzero(~core)
+    if joint_planes and ambiguous.size:
+        settled = np.zeros(ambiguous.size, bool)
+        for parent, child, joint, normal in joint_planes:
+            rows = np.flatnonzero(~settled & tied[ambiguous, parent] & tied[ambiguous, child]
+                                  & (n_tied[ambiguous] == 2))
+            if rows.size == 0:
+                continue
+            beyond = (x[ambiguous[rows]] - joint) @ normal > 0
+            out[ambiguous[rows]] = np.where(beyond, child, parent)
+            settled[rows] = True
+        ambiguous = ambiguous[~settled]
     if ambiguous.size:
         dist = np.full((ambiguous.size, n_bodies), np.inf)
         for b in range(n_bodies):

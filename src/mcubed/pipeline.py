@@ -34,7 +34,7 @@ from .errors import InputError, ParameterError
 from .fitting import FitParameters, Thresholds, adjacency, merge_stage, split_stage
 from .identification import GROUPINGS, IDENTIFICATION_CURVES, IdentifyParameters, identify_bodies
 from .matching import MATCHING_METHODS, MatchParameters, Paths, match_frame_paper, predict, track_frame
-from .labelling import ReferenceLabels, label_frame, nearest_labels
+from .labelling import ReferenceLabels, label_frame, nearest_labels, refine_reference_labels
 from .parallel import map_ordered
 from .progress import progress
 from .refinement import RefineParameters, merge_and_prune, refine_bodies
@@ -234,7 +234,8 @@ def sample_sequence(volumes: VolumeSequence, timer: _Timer, show: bool, workers:
     def one(t: int):
         return _sample_frame(volumes.frame(t), t, volumes.frame_source(t))
 
-    for t, (s, n, normals) in zip(frames, progress(map_ordered(one, frames, workers), "surface", show)):
+    for t, (s, n, normals) in zip(frames, progress(map_ordered(one, frames, workers), "surface", show,
+                                                                len(frames))):
         pts.append(s.points)
         surf.append(s.surface)
         wts.append(s.weights)
@@ -500,7 +501,7 @@ def run(
     ref_labels = nearest_labels(ref_occupied.astype(float), samples.points[0], sample_labels[0])
     templates = Templates.from_labels(ref_surface, normals0, ref_labels[ref_voxels.surface],
                                       n_bodies, reg.max_template_points)
-    motion, _ = register_sequence(templates, surfaces, motion, reg, workers=workers)
+    motion, _ = register_sequence(templates, surfaces, motion, reg, workers=workers, show=show_progress)
     probe = np.unique(np.linspace(0, t_count - 1, min(t_count, 24)).round().astype(int))
     probe = [int(t) for t in probe if t != 0]
     crops = {}
@@ -517,7 +518,8 @@ def run(
     templates = Templates.from_labels(ref_surface, normals0, ref_labels[ref_voxels.surface], n_bodies,
                                       reg.max_template_points)
     motion, residuals = register_sequence(templates, surfaces, motion, reg,
-                                          iterations=reg.refine_iterations, workers=workers)
+                                          iterations=reg.refine_iterations, workers=workers,
+                                          show=show_progress)
     start = timer.add("registration", start)
 
     sizes = np.bincount(ref_labels, minlength=n_bodies)
@@ -543,7 +545,12 @@ def run(
     )
     motion = BodyMotion(motion.rotations[:, order], motion.translations[:, order])
     body_of_path = rank[body_of_path]
-    reference = ReferenceLabels.from_points(ref_occupied, rank[ref_labels].astype(np.int16), n_bodies)
+    ref_labels = rank[ref_labels].astype(np.int16)
+    # With the joints known, voxels near a joint that both bodies' motions
+    # explain go to the side of the joint they lie on.
+    ref_labels = refine_reference_labels(ref_occupied, ref_labels, motion, crops, n_bodies,
+                                         joint_planes=_joint_planes(skeleton, ref_occupied, ref_labels))
+    reference = ReferenceLabels.from_points(ref_occupied, ref_labels, n_bodies)
 
     if params.joints == "paper":
         joints_vox = paper_joints(paths, body_of_path, skeleton)
@@ -577,6 +584,21 @@ def run(
     )
 
 
+def _joint_planes(skeleton: Skeleton, occupied: np.ndarray, labels: np.ndarray):
+    """(parent, child, joint, unit direction from the joint into the child) per joint."""
+    planes = []
+    for c in range(1, len(skeleton.parents)):
+        p = int(skeleton.parents[c])
+        mine = occupied[labels == c]
+        if p < 0 or len(mine) == 0:
+            continue
+        direction = mine.mean(axis=0) - skeleton.joints[c]
+        norm = float(np.linalg.norm(direction))
+        if norm > 1e-6:
+            planes.append((p, c, skeleton.joints[c], direction / norm))
+    return planes
+
+
 def _world_transforms(motion: BodyMotion, grid: Grid) -> np.ndarray:
     """Body poses in world units: x_world(t) = R x_world(0) + (o − R o + s t)."""
     m = motion.matrices()
@@ -597,7 +619,8 @@ def label_voxels(volumes, reference: ReferenceLabels, motion: BodyMotion, n_occu
         return label_frame(frame_voxels(volumes.frame(t)).occupied, reference, motion, t)
 
     frames = range(volumes.n_frames)
-    for t, lab in zip(frames, progress(map_ordered(one, frames, workers), "labelling", show)):
+    for t, lab in zip(frames, progress(map_ordered(one, frames, workers), "labelling", show,
+                                                        len(frames))):
         out[offsets[t] : offsets[t + 1]] = lab
     return out, offsets
 

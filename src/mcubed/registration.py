@@ -23,6 +23,7 @@ from scipy.spatial import cKDTree
 
 from .bodies import BodyMotion
 from .parallel import map_ordered
+from .progress import progress
 
 
 @dataclass(frozen=True)
@@ -221,6 +222,7 @@ def register_sequence(
     reference: int = 0,
     iterations: int | None = None,
     workers: int | None = None,
+    show: bool = False,
 ) -> tuple[BodyMotion, np.ndarray]:
     """Refine every frame's poses (the reference frame stays the identity).
 
@@ -244,6 +246,7 @@ def register_sequence(
     def one(t: int):
         return register_frame(templates, surfaces.tree(t), rot[t], trans[t], params)
 
-    for t, (r, tr, rs) in zip(frames, map_ordered(one, frames, workers)):
+    done = progress(map_ordered(one, frames, workers), "registration", show, len(frames))
+    for t, (r, tr, rs) in zip(frames, done):
         rot[t], trans[t], res[t] = r, tr, rs
     return BodyMotion(rot, trans), res
