@@ -465,7 +465,8 @@ def run(
     samples, n_occupied, normals0 = sample_sequence(volumes, timer, show_progress, workers)
     t_count = samples.n_frames
 
-    passes, found = discover_bodies(samples, params, timer, show_progress)
+    discovery = samples
+    passes, found = discover_bodies(discovery, params, timer, show_progress)
     start = time.perf_counter()
 
     # Gather the final bodies' paths into one set.
@@ -482,7 +483,7 @@ def run(
     n_bodies = len(found)
     sample_labels = []
     for t in range(t_count):
-        lab = np.full(len(samples.points[t]), -1, dtype=np.int16)
+        lab = np.full(len(discovery.points[t]), -1, dtype=np.int16)
         for i, b in enumerate(found):
             lab[b.masks[t]] = i
         sample_labels.append(lab)
@@ -498,7 +499,7 @@ def run(
     ref_voxels = frame_voxels(volumes.frame(0))
     ref_occupied = ref_voxels.occupied
     ref_surface = ref_occupied[ref_voxels.surface].astype(float)
-    ref_labels = nearest_labels(ref_occupied.astype(float), samples.points[0], sample_labels[0])
+    ref_labels = nearest_labels(ref_occupied.astype(float), discovery.points[0], sample_labels[0])
     templates = Templates.from_labels(ref_surface, normals0, ref_labels[ref_voxels.surface],
                                       n_bodies, reg.max_template_points)
     motion, _ = register_sequence(templates, surfaces, motion, reg, workers=workers, show=show_progress)

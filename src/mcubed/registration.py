@@ -49,7 +49,7 @@ class RegistrationParameters:
         cylinder, a slide along it) stay where the starting pose put them.
     """
 
-    iterations: int = 4
+    iterations: int = 3
     refine_iterations: int = 2
     max_template_points: int = 250
     trim_factor: float = 2.5
