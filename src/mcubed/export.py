@@ -62,7 +62,7 @@ def motion_arrays(result: Result) -> dict[str, np.ndarray]:
 
 
 def _world_parameters(paths: Paths, result: Result) -> np.ndarray:
-    grid = result.grid
+    grid = result.working_grid
     centers = grid.to_world(paths.centers)
     radii = paths.radii * grid.voxel_size
     quats = rotation_to_quaternion(paths.axes)
@@ -71,7 +71,7 @@ def _world_parameters(paths: Paths, result: Result) -> np.ndarray:
 
 def ellipsoid_arrays(result: Result) -> dict[str, np.ndarray]:
     """The arrays of ``ellipsoids.npz``."""
-    vs = result.grid.voxel_size
+    vs = result.working_grid.voxel_size
     out = {
         "parameters": _world_parameters(result.paths, result),
         "path": np.arange(result.paths.n_paths, dtype=np.int64),

@@ -124,20 +124,22 @@ def assign(points: np.ndarray, ell: EllipsoidSet, reach: float = 1.8,
            point_group: np.ndarray | None = None, ell_group: np.ndarray | None = None) -> np.ndarray:
     """Index of the ellipsoid in which each point lies relatively deepest.
 
-    Each ellipsoid is only tested against the points inside its bounding box grown
-    ``reach`` times (the ellipsoid the point is deepest in is almost always within
-    that), found by a binary search on the points sorted along their longest
-    extent; the rare points outside every grown box are tested against all
+    Each ellipsoid is only tested against the points of its slab: those whose
+    coordinate along the points' longest extent falls within its bounding box
+    grown ``reach`` times, a contiguous run of the points sorted along that axis.
+    A point within the grown shell of some ellipsoid then finds its deepest one
+    exactly; the rare points outside every grown shell are tested against all
     ellipsoids. With ``point_group`` and ``ell_group``, a point is only given to an
     ellipsoid of its own group.
     """
     n = len(points)
-    best = np.full(n, np.inf)
     label = np.full(n, -1, dtype=np.intp)
     if n == 0 or len(ell) == 0:
         return label
+    # Work in the sorted order, so that each ellipsoid's slab is a plain slice.
+    sorted_best = np.full(n, np.inf)
+    sorted_label = np.full(n, -1, dtype=np.intp)
     axis = int(np.argmax(np.ptp(points, axis=0)))
-    others = [i for i in range(3) if i != axis]
     order = np.argsort(points[:, axis], kind="stable")
     sorted_pts = points[order]
     sorted_group = None if point_group is None else point_group[order]
@@ -151,17 +153,21 @@ def assign(points: np.ndarray, ell: EllipsoidSet, reach: float = 1.8,
         s, e = starts[k], ends[k]
         if e <= s:
             continue
-        d = sorted_pts[s:e] - ell.centers[k]
-        inside = (np.abs(d[:, others[0]]) <= half[k, others[0]]) & (
-            np.abs(d[:, others[1]]) <= half[k, others[1]])
-        if sorted_group is not None:
-            inside &= sorted_group[s:e] == ell_group[k]
-        local = d[inside] @ inv_axes[k]
+        # Depth of the whole slab at once: testing the box first costs more
+        # array passes than it saves.
+        local = (sorted_pts[s:e] - ell.centers[k]) @ inv_axes[k]
         q = np.einsum("ni,ni->n", local, local)
-        idx = order[s:e][inside]
-        better = q < best[idx]
-        best[idx[better]] = q[better]
-        label[idx[better]] = k
+        if sorted_group is not None:
+            q[sorted_group[s:e] != ell_group[k]] = np.inf
+        cur = sorted_best[s:e]
+        better = q < cur
+        cur[better] = q[better]
+        sorted_label[s:e][better] = k
+    # A point within q <= reach² of some shell is inside that shell's grown box,
+    # and so in the slab of every shell it could lie deeper in: its answer is
+    # exact. The others are tested against all shells below.
+    sorted_label[sorted_best > reach * reach] = -1
+    label[order] = sorted_label
     rest = np.flatnonzero(label < 0)
     if rest.size:
         q = normalised_radius(points[rest], ell)

@@ -40,7 +40,8 @@ from .progress import progress
 from .refinement import RefineParameters, merge_and_prune, refine_bodies
 from .registration import FrameSurfaces, RegistrationParameters, Templates, register_sequence
 from .skeleton import JOINT_METHODS, Skeleton, build_skeleton, forward_joint_positions, paper_joints
-from .surface import frame_voxels
+from .resolution import WorkingVolumes, working_volumes
+from .surface import frame_voxels, occupied_voxels
 from .volumes import Grid, VolumeSequence
 
 
@@ -68,6 +69,9 @@ class Parameters:
     workers : int or None
         Threads for the per-frame stages (None: all cores); results do not
         depend on it.
+    max_extent : int or None
+        Subjects larger than this many voxels are analysed on coarser blocks
+        (`mcubed.resolution`); None analyses every input at its own resolution.
     min_part_voxels : float
         Remainders smaller than this fraction of the subject's voxels are kept as
         one body (too few voxels to split meaningfully).
@@ -84,6 +88,7 @@ class Parameters:
     min_part_voxels: float = 0.004
     revisit_largest: bool = False
     workers: int | None = None
+    max_extent: int | None = 140
 
     def validate(self) -> None:
         if self.match.method not in MATCHING_METHODS:
@@ -152,6 +157,10 @@ class Result:
     Attributes
     ----------
     grid : Grid
+        The input's grid.
+    working_grid : Grid
+        The grid the analysis ran on (see `mcubed.resolution`); voxel-unit
+        quantities (paths, motion, skeleton) are in its voxels.
     n_frames : int
     passes : list of PassResult
         Steps 1–3 of every pass, the whole subject first.
@@ -175,6 +184,7 @@ class Result:
     """
 
     grid: Grid
+    working_grid: Grid
     n_frames: int
     passes: list[PassResult]
     paths: Paths
@@ -462,6 +472,10 @@ def run(
     params.validate()
     timer = _Timer()
     workers = params.workers
+    start = time.perf_counter()
+    source = volumes
+    volumes = working_volumes(source, params.max_extent)
+    timer.add("surface", start)
     samples, n_occupied, normals0 = sample_sequence(volumes, timer, show_progress, workers)
     t_count = samples.n_frames
 
@@ -503,7 +517,7 @@ def run(
     templates = Templates.from_labels(ref_surface, normals0, ref_labels[ref_voxels.surface],
                                       n_bodies, reg.max_template_points)
     motion, _ = register_sequence(templates, surfaces, motion, reg, workers=workers, show=show_progress)
-    probe = np.unique(np.linspace(0, t_count - 1, min(t_count, 24)).round().astype(int))
+    probe = np.unique(np.linspace(0, t_count - 1, min(t_count, params.refine.probe_frames)).round().astype(int))
     probe = [int(t) for t in probe if t != 0]
     crops = {}
     for t in probe:
@@ -562,12 +576,13 @@ def run(
     body_transforms = _world_transforms(motion, grid)
     start = timer.add("skeleton", start)
 
-    labels, offsets = label_voxels(volumes, reference, motion, n_occupied, show_progress, workers)
+    labels, offsets = label_voxels(volumes, reference, motion, show_progress, workers)
     timer.add("labelling", start)
 
     names = body_names(skeleton, joints_vox[0], grid.up)
     return Result(
-        grid=grid,
+        grid=source.grid,
+        working_grid=volumes.grid,
         n_frames=t_count,
         passes=passes,
         paths=paths,
@@ -609,20 +624,30 @@ def _world_transforms(motion: BodyMotion, grid: Grid) -> np.ndarray:
     return m
 
 
-def label_voxels(volumes, reference: ReferenceLabels, motion: BodyMotion, n_occupied, show: bool,
+def label_voxels(volumes: WorkingVolumes, reference: ReferenceLabels, motion: BodyMotion, show: bool,
                  workers: int | None = None):
-    """Body of every occupied voxel, frames concatenated in flatnonzero order."""
-    offsets = np.zeros(len(n_occupied) + 1, dtype=np.int64)
-    offsets[1:] = np.cumsum(n_occupied)
-    out = np.empty(int(offsets[-1]), dtype=np.int16)
+    """Body of every occupied voxel of the input (at its own resolution), frames
+    concatenated in flatnonzero order, and the offsets of the frames."""
+
+    f = volumes.factor
 
     def one(t: int) -> np.ndarray:
-        return label_frame(frame_voxels(volumes.frame(t)).occupied, reference, motion, t)
+        occupied = occupied_voxels(volumes.source.frame(t))
+        if f == 1:
+            return label_frame(occupied, reference, motion, t)
+        # Every input voxel takes the label of the working voxel it falls in.
+        blocks = occupied.astype(np.int64) // f
+        key = (blocks[:, 0] * (1 << 21) + blocks[:, 1]) * (1 << 21) + blocks[:, 2]
+        uniq, inverse = np.unique(key, return_inverse=True)
+        first = np.zeros(uniq.size, dtype=np.int64)
+        first[inverse[::-1]] = np.arange(len(key))[::-1]
+        return label_frame(blocks[first], reference, motion, t)[inverse]
 
     frames = range(volumes.n_frames)
-    for t, lab in zip(frames, progress(map_ordered(one, frames, workers), "labelling", show,
-                                                        len(frames))):
-        out[offsets[t] : offsets[t + 1]] = lab
+    parts = list(progress(map_ordered(one, frames, workers), "labelling", show, len(frames)))
+    offsets = np.zeros(len(parts) + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum([len(p) for p in parts])
+    out = np.concatenate(parts).astype(np.int16) if parts else np.zeros(0, np.int16)
     return out, offsets
 
 

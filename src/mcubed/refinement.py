@@ -51,6 +51,9 @@ class RefineParameters:
     min_body : float
         Bodies with fewer reference voxels than this fraction of the subject's are
         given to the neighbour they touch most.
+    probe_frames : int
+        Frames, spread evenly over the sequence, in which motion consistency is
+        tested.
     """
 
     enabled: bool = True
@@ -61,6 +64,7 @@ class RefineParameters:
     max_rounds: int = 3
     merge_extra: float = 0.03
     min_body: float = 0.008
+    probe_frames: int = 24
 
 
 def inconsistency(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,

@@ -137,6 +137,16 @@ def _bounds(volume: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     return lo, hi
 
 
+def occupied_voxels(volume: np.ndarray) -> np.ndarray:
+    """Indices [M, 3] (int16) of the occupied voxels, in `numpy.flatnonzero` order."""
+    b = _bounds(volume)
+    if b is None:
+        return np.zeros((0, 3), np.int16)
+    lo, hi = b
+    idx = np.nonzero(volume[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]])
+    return np.stack(idx, axis=1).astype(np.int16) + lo.astype(np.int16)
+
+
 def frame_voxels(volume: np.ndarray) -> FrameVoxels:
     """Occupied and surface voxels of a bool volume [X, Y, Z].
 
