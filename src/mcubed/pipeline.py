@@ -276,7 +276,7 @@ def run_passes(groups: list[Samples], params: Parameters, timer: _Timer, depth: 
         start = timer.add("split", start)
         lab0, ell0 = merge_stage(p0, s0, lab0, th.t_merge, fit, weights=w0)
         start = timer.add("merge", start)
-        first.append((th, lab0, ell0))
+        first.append((th, lab0.astype(np.int16), ell0))
     n_t = groups[0].n_frames
     label = "matching" if depth == 0 else f"matching (parts, level {depth})"
     results = []
@@ -305,12 +305,12 @@ def _match_paper(g: Samples, th: Thresholds, lab0, ell0, params: Parameters, lab
     for t in progress(range(1, n_t), label, show):
         if len(g.points[t]) == 0:
             frames.append(frames[-1])
-            labels.append(np.zeros(0, np.intp))
+            labels.append(np.zeros(0, np.int16))
             continue
         lab, ell, raw[t], splits[t], merges[t] = match_frame_paper(
             g.points[t], g.surface[t], frames[-1], th.t_split, params.fit, params.match, weights=g.weights[t])
         frames.append(ell)
-        labels.append(lab)
+        labels.append(lab.astype(np.int16))
     return Paths.stack(frames, splits, merges, raw), labels
 
 
@@ -334,7 +334,7 @@ def _track_together(groups: list[Samples], first, params: Parameters, label: str
         if len(pts) == 0:
             frames.append(frames[-1])
             for lst in per_group_labels:
-                lst.append(np.zeros(0, np.intp))
+                lst.append(np.zeros(0, np.int16))
             continue
         pred = predict(frames[-1], frames[-2] if t > 1 else None, match.velocity_damping)
         lab, new = track_frame(pts, surf, pred, fit, match, radii=radii, weights=wts,
@@ -342,7 +342,8 @@ def _track_together(groups: list[Samples], first, params: Parameters, label: str
         frames.append(new)
         bounds = np.concatenate([[0], np.cumsum(counts)])
         for i, lst in enumerate(per_group_labels):
-            lst.append(lab[bounds[i] : bounds[i + 1]] - offsets[i])
+            # Ellipsoid indices fit int16; per-frame labels of every pass are kept.
+            lst.append((lab[bounds[i] : bounds[i + 1]] - offsets[i]).astype(np.int16))
     paths = Paths.stack(frames)
     out = []
     for i in range(len(groups)):

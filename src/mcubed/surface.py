@@ -88,10 +88,12 @@ class FrameVoxels:
         else:
             on_lattice = np.all(self.occupied % stride == 0, axis=1)
             index = np.flatnonzero(surface | on_lattice)
-        weights = np.where(surface[index], 1.0, float(stride**3))
+        weights = np.where(surface[index], 1.0, float(stride**3)).astype(np.float32)
         return VoxelSample(
             index=index,
-            points=self.occupied[index].astype(float),
+            # float32 holds voxel indices exactly and halves what a long
+            # sequence keeps in memory; arithmetic with it promotes to float64.
+            points=self.occupied[index].astype(np.float32),
             surface=surface[index],
             weights=weights,
             stride=stride,

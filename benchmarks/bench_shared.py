@@ -1,0 +1,89 @@
+"""The pipeline on the real recordings in ``../shared/data`` (not part of the repo).
+
+* horse gallop mesh sequence (Sumner & Popović): voxelised solid, run with the
+  defaults; prints the bodies, the skeleton tree and the bone lengths.
+* CMU 131_01 walk: a capsule body driven by the BVH, voxelised, run with the
+  defaults and scored against the BVH's own joints.
+
+Usage::
+
+    python benchmarks/bench_shared.py [--resolution 128] [--data ../shared/data]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mcubed.bvh import read_bvh
+from mcubed.evaluate import evaluate, format_evaluation
+from mcubed.export import motion_arrays
+from mcubed.pipeline import run
+from mcubed.synth.bvh_body import bvh_model
+from mcubed.synth.mesh import load_mesh_sequence, mesh_sequence_volumes
+from mcubed.synth.render import render_sequence
+from mcubed.volumes import VolumeSequence
+
+DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def describe(result) -> str:
+    jp = result.joint_positions
+    lines = []
+    for j, (name, p) in enumerate(zip(result.joint_names, result.joint_parents)):
+        if p < 0:
+            lines.append(f"  {name} (root)")
+            continue
+        length = np.linalg.norm(jp[:, j] - jp[:, p], axis=-1)
+        lines.append(f"  {name} <- {result.joint_names[p]}: bone {np.mean(length):.3f} "
+                     f"(CV {100 * np.std(length) / max(np.mean(length), 1e-12):.2f} %)")
+    return "\n".join(lines)
+
+
+def horse(data: Path, resolution: int) -> None:
+    mesh = load_mesh_sequence(data / "horse_gallop_mesh_sequence.npz")
+    start = time.perf_counter()
+    occ, grid = mesh_sequence_volumes(mesh.vertices, mesh.faces, resolution=resolution, fps=mesh.fps, up=1)
+    vox = time.perf_counter() - start
+    start = time.perf_counter()
+    result = run(VolumeSequence.from_array(occ, grid, source="horse"))
+    seconds = time.perf_counter() - start
+    print(f"horse gallop, {occ.shape[0]} frames at {resolution}³ (voxelised in {vox:.1f} s): "
+          f"{result.n_bodies} bodies, {seconds:.1f} s ({1000 * seconds / occ.shape[0]:.0f} ms/frame)")
+    print(describe(result))
+
+
+def cmu(data: Path, resolution: int) -> None:
+    take = read_bvh(data / "cmu_131_01_walk.bvh")
+    seq = bvh_model(take, frame_step=4)
+    occ, grid, gt = render_sequence(seq, resolution=resolution)
+    start = time.perf_counter()
+    result = run(VolumeSequence.from_array(occ, grid, source="cmu"))
+    seconds = time.perf_counter() - start
+    print(f"\nCMU 131_01 walk, {occ.shape[0]} frames at {seq.fps:.0f} fps, {resolution}³ "
+          f"({grid.voxel_size * 100:.1f} cm voxels): {result.n_bodies} bodies, {seconds:.1f} s "
+          f"({1000 * seconds / occ.shape[0]:.0f} ms/frame)")
+    print(describe(result))
+    print(format_evaluation(evaluate(motion_arrays(result), gt)))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--resolution", type=int, default=128)
+    ap.add_argument("--data", default=os.environ.get("MCUBED_SHARED_DATA", str(DEFAULT_DATA)))
+    args = ap.parse_args(argv)
+    data = Path(args.data)
+    if not data.is_dir():
+        print(f"{data}: no shared data folder; nothing to do")
+        return 0
+    horse(data, args.resolution)
+    cmu(data, args.resolution)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
