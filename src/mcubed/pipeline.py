@@ -361,7 +361,7 @@ class _Body:
 
     pass_index: int
     paths: np.ndarray
-    masks: list[np.ndarray]  # per frame, which points of the whole-sequence samples
+    mask0: np.ndarray  # which of the first frame's samples it holds
 
 
 def discover_bodies(samples: Samples, params: Parameters, timer: _Timer, show: bool):
@@ -390,12 +390,10 @@ def _split_pass(pr: PassResult, k: int, index_sets, points0: np.ndarray, depth: 
     body = pr.body_of_path
     n_b = int(body.max()) + 1
     size = np.bincount(body, weights=pr.paths.counts[0], minlength=n_b)
-    point_body = [body[lab] for lab in pr.labels]
 
     def keep(b_ids) -> None:
         for b in b_ids:
-            bodies.append(_Body(k, np.flatnonzero(body == b),
-                                [idx[pb == b] for idx, pb in zip(index_sets, point_body)]))
+            bodies.append(_Body(k, np.flatnonzero(body == b), index_sets[0][body[pr.labels[0]] == b]))
 
     if not params.iterative or depth >= params.max_depth or n_b == 1:
         keep(range(n_b))
@@ -480,8 +478,7 @@ def run(
     samples, n_occupied, normals0 = sample_sequence(volumes, timer, show_progress, workers)
     t_count = samples.n_frames
 
-    discovery = samples
-    passes, found = discover_bodies(discovery, params, timer, show_progress)
+    passes, found = discover_bodies(samples, params, timer, show_progress)
     start = time.perf_counter()
 
     # Gather the final bodies' paths into one set.
@@ -496,12 +493,10 @@ def run(
     )
     body_of_path = np.concatenate([np.full(len(b.paths), i) for i, b in enumerate(found)])
     n_bodies = len(found)
-    sample_labels = []
-    for t in range(t_count):
-        lab = np.full(len(discovery.points[t]), -1, dtype=np.int16)
-        for i, b in enumerate(found):
-            lab[b.masks[t]] = i
-        sample_labels.append(lab)
+    # Bodies of the first frame's samples: the start of the reference labels.
+    labels0 = np.full(len(samples.points[0]), -1, dtype=np.int16)
+    for i, b in enumerate(found):
+        labels0[b.mask0] = i
 
     motion = body_motion(paths, body_of_path, n_bodies)
     start = timer.add("skeleton", start)
@@ -514,7 +509,7 @@ def run(
     ref_voxels = frame_voxels(volumes.frame(0))
     ref_occupied = ref_voxels.occupied
     ref_surface = ref_occupied[ref_voxels.surface].astype(float)
-    ref_labels = nearest_labels(ref_occupied.astype(float), discovery.points[0], sample_labels[0])
+    ref_labels = nearest_labels(ref_occupied.astype(float), samples.points[0], labels0)
     templates = Templates.from_labels(ref_surface, normals0, ref_labels[ref_voxels.surface],
                                       n_bodies, reg.max_template_points)
     motion, _ = register_sequence(templates, surfaces, motion, reg, workers=workers, show=show_progress)

@@ -242,14 +242,14 @@ def refine_bodies(
     labels : ndarray [M]
     motion : BodyMotion
     """
-    from .labelling import nearest_labels
+    from .labelling import nearest_labels, refine_reference_labels
     from .registration import register_sequence
 
     points = occupied.astype(float)
     surf_points = points[surface]
     probe = sorted(crops)
     n_bodies = motion.rotations.shape[1]
-    labels = _settle_labels(occupied, labels, motion, crops, n_bodies)
+    labels = refine_reference_labels(occupied, labels, motion, crops, n_bodies)
     if not params.enabled:
         return labels, motion
     for _ in range(params.max_rounds):
@@ -262,22 +262,8 @@ def refine_bodies(
         labels = nearest_labels(points, surf_points, surf_labels)
         tpl = Templates.from_labels(surf_points, normals, labels[surface], n_bodies, reg.max_template_points)
         motion, _ = register_sequence(tpl, surfaces, motion, reg, iterations=reg.refine_iterations)
-        labels = _settle_labels(occupied, labels, motion, crops, n_bodies)
+        labels = refine_reference_labels(occupied, labels, motion, crops, n_bodies)
     return labels, motion
-
-
-def _settle_labels(occupied, labels, motion, crops, n_bodies, rounds: int = 1):
-    """Motion-consistency relabelling repeated until the labels stop changing
-    (each round lets a body take voxels a little further from its region)."""
-    from .labelling import refine_reference_labels
-
-    for _ in range(rounds):
-        new = refine_reference_labels(occupied, labels, motion, crops, n_bodies)
-        changed = np.count_nonzero(new != labels)
-        labels = new
-        if changed <= 0.001 * len(labels):
-            break
-    return labels
 
 
 def _one_body(points, normals, labels, small, large, motion, surfaces, probe, reg, params, tol) -> bool:
