@@ -88,17 +88,6 @@ class ReferenceLabels:
         out[inside] = f.values[i[:, 0], i[:, 1], i[:, 2]]
         return out
 
-    def lookup(self, points: np.ndarray) -> np.ndarray:
-        """Body each reference-frame position lies deepest in (or nearest to)."""
-        best = np.full(len(points), -1, dtype=np.int16)
-        score = np.full(len(points), -np.inf, dtype=np.float32)
-        for b in range(self.n_bodies):
-            d = self.depth(b, points)
-            better = d > score
-            best[better] = b
-            score[better] = d[better]
-        return best
-
 
 def nearest_labels(points: np.ndarray, sample_points: np.ndarray, sample_labels: np.ndarray) -> np.ndarray:
     """Label of the nearest labelled sample for each point."""
