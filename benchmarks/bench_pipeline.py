@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from mcubed.evaluate import evaluate
+from mcubed.evaluate import evaluate, headline_figures
 from mcubed.export import motion_arrays
 from mcubed.pipeline import Parameters, run
 from mcubed.synth.render import render_sequence
@@ -52,19 +52,7 @@ def bench(subject: str, resolution: int, frames: int, params: Parameters) -> dic
         "frames": frames,
         "voxels_per_frame": int(occupancy[0].sum()),
         "bodies": result.n_bodies,
-        "true_bodies": ev.n_true_bodies,
-        "joints_found": ev.n_found,
-        "joints_true": ev.n_gt_joints,
-        "key_found": ev.n_key_found,
-        "key_true": ev.n_key_joints,
-        "key_missed": ev.key_missed,
-        "missed": ev.missed,
-        "mean_error_voxels": ev.mean_error_voxels,
-        "mean_error_world": ev.mean_error_world,
-        "purity": ev.purity,
-        "coverage": ev.coverage,
-        "f_measure": ev.f_measure,
-        "bone_cv_median_pct": ev.bone_cv_median_pct,
+        **headline_figures(ev),
         "seconds": seconds,
         "ms_per_frame": 1000.0 * seconds / frames,
         "stage_ms_per_frame": {k: 1000.0 * v / frames for k, v in result.timings.items()},
@@ -81,7 +69,7 @@ def print_row(r: dict) -> None:
     print(
         f"{r['subject']:10s} {r['resolution']:4d}³  bodies {r['bodies']:2d}/{r['true_bodies']:2d}  "
         f"joints {r['joints_found']:2d}/{r['joints_true']:2d}  key {r['key_found']}/{r['key_true']}  "
-        f"err {_fmt(r['mean_error_voxels'])} vox ({_fmt(r['mean_error_world'], '.4f')})  "
+        f"err {_fmt(r['mean_error_voxels'])} vox ({_fmt(r['mean_error_m'], '.4f')} m)  "
         f"F {_fmt(r['f_measure'], '.3f')}  CV {_fmt(r['bone_cv_median_pct'])}%  "
         f"{r['ms_per_frame']:.1f} ms/frame"
     )

@@ -498,7 +498,7 @@ def demo_subject(name: str, out_dir: Path, resolution: int, frames: int, seed: i
 
     Returns the figures of the demo summary (JSON-able).
     """
-    from .evaluate import evaluate, evaluation_dict
+    from .evaluate import evaluate, evaluation_dict, headline_figures
     from .export import write_result
     from .output import atomic_directory, atomic_file
     from .pipeline import run
@@ -531,16 +531,7 @@ def demo_subject(name: str, out_dir: Path, resolution: int, frames: int, seed: i
         "voxel_size": result.grid.voxel_size,
         "voxels_frame0": n_voxels,
         "bodies": result.n_bodies,
-        "true_bodies": ev.n_true_bodies,
-        "joints_found": ev.n_found,
-        "joints_true": ev.n_gt_joints,
-        "key_found": ev.n_key_found,
-        "key_true": ev.n_key_joints,
-        "missed": list(ev.missed),
-        "mean_error_voxels": ev.mean_error_voxels,
-        "mean_error_m": ev.mean_error_world,
-        "f_measure": ev.f_measure,
-        "bone_cv_median_pct": ev.bone_cv_median_pct,
+        **headline_figures(ev),
         "render_seconds": render_seconds,
         "pipeline_seconds": run_seconds,
         "pipeline_ms_per_frame": 1000.0 * run_seconds / result.n_frames,

@@ -487,6 +487,25 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0) -> Evaluati
 # --------------------------------------------------------------------------- reporting
 
 
+def headline_figures(ev: Evaluation) -> dict:
+    """The figures a one-line summary of a result shows (demo, benchmarks)."""
+    return {
+        "true_bodies": ev.n_true_bodies,
+        "joints_found": ev.n_found,
+        "joints_true": ev.n_gt_joints,
+        "key_found": ev.n_key_found,
+        "key_true": ev.n_key_joints,
+        "missed": list(ev.missed),
+        "key_missed": list(ev.key_missed),
+        "mean_error_voxels": ev.mean_error_voxels,
+        "mean_error_m": ev.mean_error_world,
+        "purity": ev.purity,
+        "coverage": ev.coverage,
+        "f_measure": ev.f_measure,
+        "bone_cv_median_pct": ev.bone_cv_median_pct,
+    }
+
+
 def evaluation_dict(ev: Evaluation) -> dict:
     """The evaluation as JSON-able nested dicts and lists (NaN becomes None)."""
 
