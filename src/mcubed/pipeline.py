@@ -370,18 +370,46 @@ def discover_bodies(samples: Samples, params: Parameters, timer: _Timer, show: b
     passes: list[PassResult] = []
     bodies: list[_Body] = []
     total = float(samples.weights[0].sum())
-    level = [[np.arange(len(p)) for p in samples.points]]
+    level = [([np.arange(len(p)) for p in samples.points], None)]
     depth = 0
     while level:
-        results = run_passes([samples.subset(s) for s in level], params, timer, depth, show)
+        results = run_passes([samples.subset(s) for s, _ in level], params, timer, depth, show)
         next_level = []
-        for index_sets, pr in zip(level, results):
+        for (index_sets, parent_bodies), pr in zip(level, results):
+            if parent_bodies is not None:
+                pr.body_of_path = _keep_parent_boundaries(pr.body_of_path, pr.labels[0], parent_bodies)
             passes.append(pr)
             next_level += _split_pass(pr, len(passes) - 1, index_sets, samples.points[0][index_sets[0]],
                                       depth, params, total, bodies)
         level = next_level
         depth += 1
     return passes, bodies
+
+
+def _keep_parent_boundaries(body_of_path: np.ndarray, labels0: np.ndarray, parent_bodies: np.ndarray) -> np.ndarray:
+    """Split a remainder pass's bodies along the boundaries the previous pass found.
+
+    A remainder is re-analysed with finer thresholds, but its smaller ellipsoids
+    can also miss a boundary the coarser pass saw; a body boundary found by
+    either pass is kept, and parts split in error are joined again once their
+    motion is known (`mcubed.refinement.merge_and_prune`).
+
+    Parameters
+    ----------
+    body_of_path : ndarray [N]
+        Body of each ellipsoid of the remainder pass.
+    labels0 : ndarray [S]
+        Ellipsoid of each first-frame sample of the remainder.
+    parent_bodies : ndarray [S]
+        Body of the same samples in the previous pass.
+    """
+    n = len(body_of_path)
+    keys = np.unique(parent_bodies)
+    votes = np.zeros((n, len(keys)))
+    np.add.at(votes, (labels0, np.searchsorted(keys, parent_bodies)), 1.0)
+    parent = votes.argmax(axis=1)
+    _, new = np.unique(body_of_path.astype(np.int64) * len(keys) + parent, return_inverse=True)
+    return new.reshape(-1)
 
 
 def _split_pass(pr: PassResult, k: int, index_sets, points0: np.ndarray, depth: int, params: Parameters,
@@ -421,7 +449,7 @@ def _split_pass(pr: PassResult, k: int, index_sets, points0: np.ndarray, depth: 
             # Too small (or vanishing) to analyse on its own: keep what this pass found.
             keep(sorted(set(body[c].tolist())))
             continue
-        out.append(sets)
+        out.append((sets, body[pr.labels[0][in_c[pr.labels[0]]]]))
     return out
 
 
