@@ -141,6 +141,7 @@ def fit_ellipsoids(
     error_labels: np.ndarray | None = None,
     refine: bool = True,
     weights: np.ndarray | None = None,
+    with_errors: bool = True,
 ) -> EllipsoidSet:
     """Fit one ellipsoidal shell to each of ``k`` point sets by moment analysis.
 
@@ -164,6 +165,9 @@ def fit_ellipsoids(
         Refine surface-fit radii by the least-squares shell fit.
     weights : ndarray [N], optional
         How many voxels each point stands for.
+    with_errors : bool
+        Measure D (else the errors are 0; for intermediate fits whose errors
+        nobody reads).
 
     Returns
     -------
@@ -183,6 +187,8 @@ def fit_ellipsoids(
         local = np.einsum("nij,ni->nj", axes[labels], points - centers[labels])
         radii = _refine_radii(local, labels, k, radii)
     radii = np.maximum(radii, MIN_RADIUS)
+    if not with_errors:
+        return EllipsoidSet(centers, axes, radii, counts, np.zeros(k))
     if error_points is None:
         error_points, error_labels = points, labels
     else:

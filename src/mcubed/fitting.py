@@ -89,6 +89,7 @@ def fit_pieces(
     k: int,
     params: FitParameters,
     weights: np.ndarray | None = None,
+    with_errors: bool = True,
 ) -> EllipsoidSet:
     """Fit a shell to each of ``k`` pieces of a frame's voxels.
 
@@ -104,12 +105,14 @@ def fit_pieces(
     params : FitParameters
     weights : ndarray [N], optional
         Voxels each point stands for (see `FrameVoxels.sample`).
+    with_errors : bool
+        Measure the fitting errors (see `fit_ellipsoids`).
     """
     if params.solid:
-        return fit_ellipsoids(points, labels, k, solid=True, weights=weights,
-                              error_points=points[surface], error_labels=labels[surface])
+        return fit_ellipsoids(points, labels, k, solid=True, weights=weights, error_points=points[surface],
+                              error_labels=labels[surface], with_errors=with_errors)
     return fit_ellipsoids(points[surface], labels[surface], k,
-                          weights=None if weights is None else weights[surface])
+                          weights=None if weights is None else weights[surface], with_errors=with_errors)
 
 
 def split_stage(

@@ -120,60 +120,40 @@ def normalised_radius(points: np.ndarray, ell: EllipsoidSet) -> np.ndarray:
     return np.sqrt(np.einsum("nki,nki->nk", local, local))
 
 
-def assign(points: np.ndarray, ell: EllipsoidSet, reach: float = 1.8,
-           point_group: np.ndarray | None = None, ell_group: np.ndarray | None = None) -> np.ndarray:
+def assign(points: np.ndarray, ell: EllipsoidSet, point_group: np.ndarray | None = None,
+           ell_group: np.ndarray | None = None) -> np.ndarray:
     """Index of the ellipsoid in which each point lies relatively deepest.
 
-    Each ellipsoid is only tested against the points of its slab: those whose
-    coordinate along the points' longest extent falls within its bounding box
-    grown ``reach`` times, a contiguous run of the points sorted along that axis.
-    A point within the grown shell of some ellipsoid then finds its deepest one
-    exactly; the rare points outside every grown shell are tested against all
-    ellipsoids. With ``point_group`` and ``ell_group``, a point is only given to an
+    The squared normalised radius ``(x − c)ᵀ A (x − c)`` with
+    ``A = R diag(1/r²) Rᵀ`` is a linear function of the ten monomials of x of
+    degree ≤ 2, so all points against all ellipsoids is one matrix product
+    (points are centred first so the monomials stay small and the cancellation
+    harmless). With ``point_group`` and ``ell_group``, a point is only given to an
     ellipsoid of its own group.
     """
-    n = len(points)
+    n, k = len(points), len(ell)
     label = np.full(n, -1, dtype=np.intp)
-    if n == 0 or len(ell) == 0:
+    if n == 0 or k == 0:
         return label
-    # Work in the sorted order, so that each ellipsoid's slab is a plain slice.
-    sorted_best = np.full(n, np.inf)
-    sorted_label = np.full(n, -1, dtype=np.intp)
-    axis = int(np.argmax(np.ptp(points, axis=0)))
-    order = np.argsort(points[:, axis], kind="stable")
-    sorted_pts = points[order]
-    sorted_group = None if point_group is None else point_group[order]
-    key = sorted_pts[:, axis]
-    # Half-extent of each grown ellipsoid's bounding box along each world axis.
-    half = reach * np.sqrt(np.einsum("kij,kj->ki", ell.axes**2, ell.radii**2))
-    starts = np.searchsorted(key, ell.centers[:, axis] - half[:, axis])
-    ends = np.searchsorted(key, ell.centers[:, axis] + half[:, axis], side="right")
-    inv_axes = ell.axes / ell.radii[:, None, :]  # local = d @ (axes / radii)
-    for k in range(len(ell)):
-        s, e = starts[k], ends[k]
-        if e <= s:
-            continue
-        # Depth of the whole slab at once: testing the box first costs more
-        # array passes than it saves.
-        local = (sorted_pts[s:e] - ell.centers[k]) @ inv_axes[k]
-        q = np.einsum("ni,ni->n", local, local)
-        if sorted_group is not None:
-            q[sorted_group[s:e] != ell_group[k]] = np.inf
-        cur = sorted_best[s:e]
-        better = q < cur
-        cur[better] = q[better]
-        sorted_label[s:e][better] = k
-    # A point within q <= reach² of some shell is inside that shell's grown box,
-    # and so in the slab of every shell it could lie deeper in: its answer is
-    # exact. The others are tested against all shells below.
-    sorted_label[sorted_best > reach * reach] = -1
-    label[order] = sorted_label
-    rest = np.flatnonzero(label < 0)
-    if rest.size:
-        q = normalised_radius(points[rest], ell)
+    origin = points.mean(axis=0)
+    x = points - origin
+    c = ell.centers - origin
+    a = np.einsum("kij,kj,klj->kil", ell.axes, 1.0 / ell.radii**2, ell.axes)
+    ac = np.einsum("kij,kj->ki", a, c)
+    coef = np.concatenate([
+        a[:, [0, 1, 2], [0, 1, 2]],
+        2.0 * a[:, [0, 0, 1], [1, 2, 2]],
+        -2.0 * ac,
+        np.einsum("ki,ki->k", c, ac)[:, None],
+    ], axis=1)  # [K, 10]
+    chunk = max(1, (1 << 22) // k)  # bounds the [points, K] block
+    for s in range(0, n, chunk):
+        xs = x[s : s + chunk]
+        mono = np.concatenate([xs * xs, xs[:, [0, 0, 1]] * xs[:, [1, 2, 2]], xs, np.ones((len(xs), 1))], axis=1)
+        q = mono @ coef.T
         if point_group is not None:
-            q[point_group[rest][:, None] != ell_group[None, :]] = np.inf
-        label[rest] = np.argmin(q, axis=1)
+            q[point_group[s : s + chunk, None] != ell_group[None, :]] = np.inf
+        label[s : s + chunk] = np.argmin(q, axis=1)
     return label
 
 
@@ -243,9 +223,10 @@ def track_frame(
     ell = predicted
     k = len(ell)
     labels = np.zeros(len(points), dtype=np.intp)
-    for _ in range(max(1, params.iterations)):
+    rounds = max(1, params.iterations)
+    for i in range(rounds):
         labels = assign(points, ell, point_group=point_group, ell_group=ell_group)
-        fitted = fit_pieces(points, surface, labels, k, fit, weights)
+        fitted = fit_pieces(points, surface, labels, k, fit, weights, with_errors=i == rounds - 1)
         axes = align_axes(ell.axes, fitted.axes)
         new = EllipsoidSet(fitted.centers, axes, radii, fitted.counts, fitted.errors)
         lost = fitted.counts < max(4, fit.min_points // 2)
