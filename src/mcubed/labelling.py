@@ -81,12 +81,23 @@ class ReferenceLabels:
         """Signed depth of (fractional) voxel positions in body ``b``'s reference
         voxels; ``-inf`` outside its field."""
         f = self.fields[b]
-        idx = np.rint(points).astype(np.int64) - f.lo
-        inside = np.all((idx >= 0) & (idx < np.array(f.values.shape)), axis=1)
-        out = np.full(len(points), -np.inf, dtype=np.float32)
-        i = idx[inside]
-        out[inside] = f.values[i[:, 0], i[:, 1], i[:, 2]]
-        return out
+        return lookup(f.values, f.lo, points, -np.inf)
+
+
+def lookup(values: np.ndarray, lo: np.ndarray, points: np.ndarray, fill) -> np.ndarray:
+    """Values of a 3D array whose voxel (0, 0, 0) sits at ``lo``, at the voxels
+    nearest to ``points`` [N, 3]; ``fill`` outside the array."""
+    idx = np.rint(points).astype(np.int64) - lo
+    # Column by column: reductions along a length-3 axis are slow in NumPy.
+    flat = np.zeros(len(points), dtype=np.int64)
+    inside = np.ones(len(points), dtype=bool)
+    for axis, size in enumerate(values.shape):
+        i = idx[:, axis]
+        inside &= (i >= 0) & (i < size)
+        flat = flat * size + i
+    out = np.full(len(points), fill, dtype=values.dtype)
+    out[inside] = values.ravel()[flat[inside]]
+    return out
 
 
 def nearest_labels(points: np.ndarray, sample_points: np.ndarray, sample_labels: np.ndarray) -> np.ndarray:
@@ -135,23 +146,25 @@ def refine_reference_labels(
     -------
     ndarray [M] int
     """
-    ref = ReferenceLabels.from_points(occupied, labels, n_bodies, margin=int(np.ceil(reach)) + 1)
+    occupied = np.asarray(occupied, dtype=np.int64)
     x = occupied.astype(float)
     score = np.full((len(x), n_bodies), -np.inf)
+    pad = int(np.ceil(reach)) + 1
     for b in range(n_bodies):
-        cand = np.flatnonzero(ref.depth(b, x) >= -reach)
-        if cand.size == 0:
+        mine = occupied[labels == b]
+        if len(mine) == 0:
             continue
+        # Candidates: voxels within ``reach`` of the body's own.
+        lo = mine.min(axis=0) - pad
+        mask = np.zeros(tuple(mine.max(axis=0) - lo + pad + 1), bool)
+        mask[tuple((mine - lo).T)] = True
+        near = ndimage.distance_transform_edt(~mask) <= reach
+        cand = np.flatnonzero(lookup(near, lo, x, False))
         pts = x[cand]
         inside = np.zeros(len(pts))
         for t, (lo, crop) in frames.items():
             moved = pts @ motion.rotations[t, b].T + motion.translations[t, b]
-            idx = np.rint(moved).astype(np.int64) - lo
-            ok = np.all((idx >= 0) & (idx < np.array(crop.shape)), axis=1)
-            hit = np.zeros(len(pts), bool)
-            i = idx[ok]
-            hit[ok] = crop[i[:, 0], i[:, 1], i[:, 2]]
-            inside += hit
+            inside += lookup(crop, lo, moved, False)
         score[cand, b] = inside / max(len(frames), 1)
     # Voxels one body explains best are that body's core; a voxel several bodies
     # explain equally well (near a joint, where all their motions keep it inside)
@@ -189,6 +202,9 @@ def refine_reference_labels(
     return out.astype(labels.dtype)
 
 
+_CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+
+
 def label_frame(occupied: np.ndarray, ref: ReferenceLabels, motion: BodyMotion, t: int) -> np.ndarray:
     """Body of every occupied voxel of frame ``t``: the body whose inverse pose
     carries it deepest into (or nearest to) that body's reference voxels.
@@ -206,16 +222,19 @@ def label_frame(occupied: np.ndarray, ref: ReferenceLabels, motion: BodyMotion, 
     ndarray [M] int16
     """
     x = np.asarray(occupied, dtype=float)
+    cols = np.ascontiguousarray(x.T)
     best = np.zeros(len(x), dtype=np.int16)
     score = np.full(len(x), -np.inf, dtype=np.float32)
     for b, f in enumerate(ref.fields):
         r, tr = motion.rotations[t, b], motion.translations[t, b]
         # Only voxels inside the body's field, carried to frame t, can score.
-        corners = f.lo + np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) * (
-            np.array(f.values.shape) - 1)
+        corners = f.lo + _CORNERS * (np.array(f.values.shape) - 1)
         moved = corners @ r.T + tr
         lo, hi = moved.min(axis=0) - 1, moved.max(axis=0) + 1
-        sel = np.flatnonzero(np.all((x >= lo) & (x <= hi), axis=1))
+        in_box = (cols[0] >= lo[0]) & (cols[0] <= hi[0])
+        for axis in (1, 2):
+            in_box &= (cols[axis] >= lo[axis]) & (cols[axis] <= hi[axis])
+        sel = np.flatnonzero(in_box)
         if sel.size == 0:
             continue
         d = ref.depth(b, (x[sel] - tr) @ r)  # R^T (x - t)

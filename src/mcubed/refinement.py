@@ -25,6 +25,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from .bodies import BodyMotion
+from .parallel import map_ordered
 from .registration import FrameSurfaces, RegistrationParameters, Templates, register_frame
 
 
@@ -71,11 +72,20 @@ def inconsistency(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,
                   surfaces: FrameSurfaces, probe: list[int], quantile: float) -> np.ndarray:
     """How far each reference surface voxel, moved by its body's pose, lands from
     the surface, as a quantile over the probe frames (voxels)."""
-    d = np.zeros((len(probe), len(points)))
-    for i, t in enumerate(probe):
-        moved = np.einsum("nij,nj->ni", motion.rotations[t, labels], points) + motion.translations[t, labels]
-        d[i], _ = surfaces.tree(t).query(moved, k=1)
-    return np.quantile(d, quantile, axis=0) if len(probe) else np.zeros(len(points))
+    if not len(probe):
+        return np.zeros(len(points))
+    bodies, inverse = np.unique(labels, return_inverse=True)
+    members = [np.flatnonzero(inverse == i) for i in range(len(bodies))]
+
+    def one(t: int) -> np.ndarray:
+        moved = np.empty((len(points), 3))
+        for b, idx in zip(bodies, members):
+            moved[idx] = points[idx] @ motion.rotations[t, b].T + motion.translations[t, b]
+        return surfaces.tree(t).query(moved, k=1)[0]
+
+    # Frames are independent: threads (the KD-tree releases the GIL).
+    d = np.stack(list(map_ordered(one, probe)))
+    return np.quantile(d, quantile, axis=0)
 
 
 def _components(points: np.ndarray, mask: np.ndarray) -> list[np.ndarray]:
@@ -266,7 +276,8 @@ def refine_bodies(
     return labels, motion
 
 
-def _one_body(points, normals, labels, small, large, motion, surfaces, probe, reg, params, tol) -> bool:
+def _one_body(points, normals, labels, small, large, motion, surfaces, probe, reg, params, tol,
+              own_u) -> bool:
     """Whether one rigid pose per frame explains the surfaces of two bodies.
 
     The pose is registered to both bodies' surface voxels together, starting
@@ -274,6 +285,8 @@ def _one_body(points, normals, labels, small, large, motion, surfaces, probe, re
     leave the subject's surface (inconsistency above the tolerance) than under
     the bodies' own poses: a region-wise test, since a part that turns about its
     own axis of symmetry shows only in its asymmetric minority of voxels.
+    ``own_u`` is the inconsistency of every surface voxel under its own body's
+    pose, kept up to date by the caller.
     """
     sel_s = np.flatnonzero(labels == small)
     sel_l = np.flatnonzero(labels == large)
@@ -290,21 +303,22 @@ def _one_body(points, normals, labels, small, large, motion, surfaces, probe, re
     # common pose will do (a shared pose only differs from the larger one's where
     # the larger body is itself ambiguous, i.e. symmetric, which this test
     # forgives since a symmetric surface stays on itself).
-    own_s = inconsistency(points[sel_s], np.full(sel_s.size, small), motion, surfaces, probe, params.quantile)
+    own_s = own_u[sel_s]
     by_l = inconsistency(points[sel_s], np.full(sel_s.size, large), motion, surfaces, probe, params.quantile)
     if (by_l > tol).mean() - (own_s > tol).mean() > 0.25:
         return False
     both = np.concatenate([sel_s, sel_l])
-    own = np.concatenate([np.full(sel_s.size, small), np.full(sel_l.size, large)])
     tpl = Templates(points[both], normals[both], np.zeros(both.size, np.int64), 1)
-    joint = np.zeros((len(probe), both.size))
-    for i, t in enumerate(probe):
+
+    def shared(t: int) -> np.ndarray:
         tree = surfaces.tree(t)
         r, tr, _ = register_frame(tpl, tree, motion.rotations[t, large][None],
                                   motion.translations[t, large][None], reg)
-        joint[i], _ = tree.query(points[both] @ r[0].T + tr[0], k=1)
+        return tree.query(points[both] @ r[0].T + tr[0], k=1)[0]
+
+    joint = np.stack(list(map_ordered(shared, probe)))
     u_joint = np.quantile(joint, params.quantile, axis=0) > tol
-    u_own = inconsistency(points[both], own, motion, surfaces, probe, params.quantile) > tol
+    u_own = own_u[both] > tol
     n_s = sel_s.size
     extra_s = u_joint[:n_s].mean() - u_own[:n_s].mean()
     extra_l = u_joint[n_s:].mean() - u_own[n_s:].mean()
@@ -380,7 +394,11 @@ def merge_and_prune(
         for a, b in pairs:
             small, large = (a, b) if sizes[a] < sizes[b] else (b, a)
             if _one_body(surf_points, normals, labels[surface], small, large, motion, surfaces, probe,
-                         reg, params, tol):
+                         reg, params, tol, u):
+                moved = labels[surface] == small
+                # The joined voxels now move with the larger body.
+                u[moved] = inconsistency(surf_points[moved], np.full(int(moved.sum()), large), motion,
+                                         surfaces, probe, params.quantile)
                 labels = np.where(labels == small, large, labels)
                 into[into == small] = large
                 alive[small] = False

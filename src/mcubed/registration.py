@@ -114,7 +114,8 @@ class FrameSurfaces:
         if tree is None:
             # Built at most once per frame even when threads ask together: a
             # duplicate build would only cost time, never change a result.
-            tree = self._trees.setdefault(t, cKDTree(self.points[t]))
+            # Larger leaves than SciPy's default query surface voxels faster.
+            tree = self._trees.setdefault(t, cKDTree(self.points[t], leafsize=32))
         return tree
 
 
