@@ -9,6 +9,7 @@ Usage::
     python benchmarks/bench_pipeline.py                      # all subjects, 64³ 128³ 256³
     python benchmarks/bench_pipeline.py --subjects human --resolutions 128
     python benchmarks/bench_pipeline.py --json results.json
+    python benchmarks/bench_pipeline.py --repeat 1          # one run per case (quicker)
 
 Times are wall-clock seconds of this process on this machine; the rendering of
 the volumes is not counted.
@@ -38,13 +39,19 @@ STAGES = ("surface", "split", "merge", "matching", "identification", "registrati
           "skeleton", "labelling")
 
 
-def bench(subject: str, resolution: int, frames: int, params: Parameters) -> dict:
+def bench(subject: str, resolution: int, frames: int, params: Parameters, repeat: int = 1) -> dict:
     seq = SUBJECTS[subject](n_frames=frames)
     occupancy, grid, gt = render_sequence(seq, resolution=resolution)
     volumes = VolumeSequence.from_array(occupancy, grid, source=f"<{subject} {resolution}³>")
-    start = time.perf_counter()
-    result = run(volumes, params)
-    seconds = time.perf_counter() - start
+    # The result is deterministic; repeats only steady the timing (the median
+    # run is reported, with its time per stage).
+    runs = []
+    for _ in range(max(1, repeat)):
+        start = time.perf_counter()
+        result = run(volumes, params)
+        runs.append((time.perf_counter() - start, result))
+    runs.sort(key=lambda r: r[0])
+    seconds, result = runs[len(runs) // 2]
     ev = evaluate(motion_arrays(result), gt)
     return {
         "subject": subject,
@@ -55,6 +62,7 @@ def bench(subject: str, resolution: int, frames: int, params: Parameters) -> dic
         **headline_figures(ev),
         "seconds": seconds,
         "ms_per_frame": 1000.0 * seconds / frames,
+        "runs_ms_per_frame": [1000.0 * r[0] / frames for r in runs],
         "stage_ms_per_frame": {k: 1000.0 * v / frames for k, v in result.timings.items()},
         "stage_seconds": dict(result.timings),
     }
@@ -83,13 +91,14 @@ def main(argv=None) -> int:
     ap.add_argument("--subjects", default=",".join(SUBJECTS), help="comma-separated subject names")
     ap.add_argument("--resolutions", default="64,128,256", help="comma-separated grid sizes")
     ap.add_argument("--frames", type=int, default=90)
+    ap.add_argument("--repeat", type=int, default=3, help="runs per case; the median time is reported")
     ap.add_argument("--json", help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
     rows = []
     print(PAPER_TABLE_1)
     for subject in args.subjects.split(","):
         for res in (int(r) for r in args.resolutions.split(",")):
-            row = bench(subject, res, args.frames, Parameters())
+            row = bench(subject, res, args.frames, Parameters(), args.repeat)
             print_row(row)
             sys.stdout.flush()
             rows.append(row)
