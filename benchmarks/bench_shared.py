@@ -2,12 +2,13 @@
 
 * horse gallop mesh sequence (Sumner & Popović): voxelised solid, run with the
   defaults; prints the bodies, the skeleton tree and the bone lengths.
-* CMU 131_01 walk: a capsule body driven by the BVH, voxelised, run with the
+* CMU 131_01 walk: a capsule body driven by the BVH, voxelised on a studio-like
+  box grid of 2 cm voxels around the whole walk (``--cmu-voxel``), run with the
   defaults and scored against the BVH's own joints.
 
 Usage::
 
-    python benchmarks/bench_shared.py [--resolution 128] [--data ../shared/data]
+    python benchmarks/bench_shared.py [--resolution 128] [--cmu-voxel 0.02] [--data ../shared/data]
 """
 
 from __future__ import annotations
@@ -57,14 +58,15 @@ def horse(data: Path, resolution: int) -> None:
     print(describe(result))
 
 
-def cmu(data: Path, resolution: int) -> None:
+def cmu(data: Path, voxel_size: float) -> None:
     take = read_bvh(data / "cmu_131_01_walk.bvh")
     seq = bvh_model(take, frame_step=4)
-    occ, grid, gt = render_sequence(seq, resolution=resolution)
+    occ, grid, gt = render_sequence(seq, voxel_size=voxel_size)
     start = time.perf_counter()
     result = run(VolumeSequence.from_array(occ, grid, source="cmu"))
     seconds = time.perf_counter() - start
-    print(f"\nCMU 131_01 walk, {occ.shape[0]} frames at {seq.fps:.0f} fps, {resolution}³ "
+    shape = "×".join(str(n) for n in grid.shape)
+    print(f"\nCMU 131_01 walk, {occ.shape[0]} frames at {seq.fps:.0f} fps, {shape} grid "
           f"({grid.voxel_size * 100:.1f} cm voxels): {result.n_bodies} bodies, {seconds:.1f} s "
           f"({1000 * seconds / occ.shape[0]:.0f} ms/frame)")
     print(describe(result))
@@ -73,7 +75,8 @@ def cmu(data: Path, resolution: int) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--resolution", type=int, default=128)
+    ap.add_argument("--resolution", type=int, default=128, help="grid size for the horse")
+    ap.add_argument("--cmu-voxel", type=float, default=0.02, help="voxel size for the CMU walk (m)")
     ap.add_argument("--data", default=os.environ.get("MCUBED_SHARED_DATA", str(DEFAULT_DATA)))
     args = ap.parse_args(argv)
     data = Path(args.data)
@@ -81,7 +84,7 @@ def main(argv=None) -> int:
         print(f"{data}: no shared data folder; nothing to do")
         return 0
     horse(data, args.resolution)
-    cmu(data, args.resolution)
+    cmu(data, args.cmu_voxel)
     return 0
 
 

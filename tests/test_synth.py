@@ -544,3 +544,18 @@ def test_bvh_model_of_the_cmu_walk():
         occ, lab = voxelize_model(m, mt[t], grid)
         assert ndimage.label(occ, structure=np.ones((3, 3, 3)))[1] == 1
         assert len(np.unique(lab[occ])) >= m.n_bodies - 1
+
+
+def test_fit_grid_voxel_size_holds_the_box_with_margin():
+    from mcubed.synth.voxelize import fit_grid_voxel_size
+
+    lo, hi = np.array([-0.5, 0.0, -2.0]), np.array([1.5, 1.5, 1.4])
+    grid = fit_grid_voxel_size(lo, hi, 0.02, margin=0.05, fps=30.0, up=1)
+    assert grid.voxel_size == 0.02 and grid.up == 1 and grid.fps == 30.0
+    first = np.asarray(grid.origin)
+    last = first + (np.asarray(grid.shape) - 1) * grid.voxel_size
+    pad = 0.05 * 3.4
+    assert np.all(first <= lo - pad + grid.voxel_size) and np.all(last >= hi + pad - grid.voxel_size)
+    assert grid.shape[2] > grid.shape[0] > grid.shape[1] / 2  # a box, not a cube
+    with pytest.raises(ValueError):
+        fit_grid_voxel_size(lo, hi, 0.0)

@@ -9,13 +9,14 @@ import numpy as np
 from ..groundtruth import GroundTruth
 from ..volumes import Grid, save_volumes
 from .model import SyntheticSequence
-from .voxelize import fit_grid, voxelize_model
+from .voxelize import fit_grid, fit_grid_voxel_size, voxelize_model
 
 __all__ = ["render_sequence", "write_sequence"]
 
 
 def render_sequence(
-    seq: SyntheticSequence, resolution: int = 128, margin: float = 0.08
+    seq: SyntheticSequence, resolution: int = 128, margin: float = 0.08,
+    voxel_size: float | None = None,
 ) -> tuple[np.ndarray, Grid, GroundTruth]:
     """Voxelise every frame of a sequence on one grid and build its ground truth.
 
@@ -29,6 +30,9 @@ def render_sequence(
         Voxels along each axis of the cubic grid.
     margin : float
         Free space on every side, as a fraction of the largest swept extent.
+    voxel_size : float, optional
+        Instead of a cube of ``resolution``³: a box grid of voxels of this size
+        around the swept bounds (`fit_grid_voxel_size`).
 
     Returns
     -------
@@ -40,7 +44,10 @@ def render_sequence(
     """
     model = seq.model
     lo, hi = model.swept_bounds(seq.body_transforms)
-    grid = fit_grid(lo, hi, resolution, margin=margin, fps=seq.fps, up=model.up)
+    if voxel_size is None:
+        grid = fit_grid(lo, hi, resolution, margin=margin, fps=seq.fps, up=model.up)
+    else:
+        grid = fit_grid_voxel_size(lo, hi, voxel_size, margin=margin, fps=seq.fps, up=model.up)
     n_t = seq.n_frames
     occupancy = np.empty((n_t,) + grid.shape, dtype=bool)
     labels = []

@@ -11,7 +11,7 @@ import numpy as np
 from ..volumes import DEFAULT_FPS, DEFAULT_UP, Grid, make_grid
 from .model import ArticulatedModel, Primitive
 
-__all__ = ["fit_grid", "mesh_topology", "voxelize_mesh", "voxelize_model", "voxelize_primitives"]
+__all__ = ["fit_grid", "fit_grid_voxel_size", "mesh_topology", "voxelize_mesh", "voxelize_model", "voxelize_primitives"]
 
 
 def fit_grid(
@@ -62,6 +62,42 @@ def fit_grid(
     centre = 0.5 * (lo + hi)
     origin = centre - 0.5 * edge + 0.5 * voxel_size  # centre of voxel (0, 0, 0)
     return make_grid((resolution,) * 3, origin, voxel_size, fps, up)
+
+
+def fit_grid_voxel_size(
+    points_min,
+    points_max,
+    voxel_size: float,
+    margin: float = 0.08,
+    fps: float = DEFAULT_FPS,
+    up: int = DEFAULT_UP,
+) -> Grid:
+    """A box grid of cubic voxels of a given size around a world box (as a
+    studio's capture volume: a walk is long, not cubic).
+
+    Every side gets ``margin`` times the box's largest extent of free space.
+
+    Parameters
+    ----------
+    points_min, points_max : array_like [3]
+    voxel_size : float
+        Edge of a voxel (world units).
+    margin, fps, up
+        As in `fit_grid`.
+    """
+    lo = np.asarray(points_min, dtype=float).reshape(3)
+    hi = np.asarray(points_max, dtype=float).reshape(3)
+    if not (np.isfinite(voxel_size) and voxel_size > 0):
+        raise ValueError(f"voxel size must be positive, got {voxel_size}")
+    if margin < 0:
+        raise ValueError(f"margin must be non-negative, got {margin}")
+    if np.any(hi < lo):
+        raise ValueError("points_max must not be below points_min")
+    pad = margin * float(np.max(hi - lo))
+    shape = np.maximum(np.ceil((hi - lo + 2 * pad) / voxel_size).astype(int), 1)
+    centre = 0.5 * (lo + hi)
+    origin = centre - 0.5 * (shape - 1) * voxel_size  # centre of voxel (0, 0, 0)
+    return make_grid(tuple(int(n) for n in shape), origin, voxel_size, fps, up)
 
 
 # --------------------------------------------------------------------------- models
