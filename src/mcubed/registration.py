@@ -16,7 +16,7 @@ registered in any order or in parallel with the same result.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -73,6 +73,25 @@ class Templates:
     normals: np.ndarray
     body: np.ndarray
     n_bodies: int
+    _padded: tuple | None = field(default=None, init=False, repr=False, compare=False)
+
+    def padded(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Points and normals as [B, M, 3] arrays, one row per body padded to the
+        largest body's M points, and the [B, M] mask of real points: per-body
+        sums become batched matrix products."""
+        if self._padded is None:
+            counts = np.bincount(self.body, minlength=self.n_bodies)
+            m = max(int(counts.max()) if counts.size else 0, 1)
+            starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+            col = np.arange(len(self.body)) - starts[self.body]
+            pts = np.zeros((self.n_bodies, m, 3))
+            nrm = np.zeros((self.n_bodies, m, 3))
+            valid = np.zeros((self.n_bodies, m), bool)
+            pts[self.body, col] = self.points
+            nrm[self.body, col] = self.normals
+            valid[self.body, col] = True
+            self._padded = (pts, nrm, valid)
+        return self._padded
 
     @classmethod
     def from_labels(cls, points: np.ndarray, normals: np.ndarray, labels: np.ndarray,
@@ -120,11 +139,22 @@ class FrameSurfaces:
 
 
 def rodrigues(omega: np.ndarray) -> np.ndarray:
-    """Rotation matrices [..., 3, 3] of rotation vectors ``omega`` [..., 3]."""
-    from scipy.spatial.transform import Rotation
-
-    flat = omega.reshape(-1, 3)
-    return Rotation.from_rotvec(flat).as_matrix().reshape(omega.shape[:-1] + (3, 3))
+    """Rotation matrices [..., 3, 3] of rotation vectors ``omega`` [..., 3]
+    (Rodrigues' formula; written out because SciPy's Rotation costs more to
+    set up than the few small rotations of an ICP step)."""
+    omega = np.asarray(omega, dtype=float)
+    theta = np.linalg.norm(omega, axis=-1)
+    small = theta < 1e-12
+    k = omega / np.where(small, 1.0, theta)[..., None]
+    kx, ky, kz = k[..., 0], k[..., 1], k[..., 2]
+    zero = np.zeros_like(kx)
+    cross = np.stack([np.stack([zero, -kz, ky], -1),
+                      np.stack([kz, zero, -kx], -1),
+                      np.stack([-ky, kx, zero], -1)], -2)
+    s, c = np.sin(theta)[..., None, None], np.cos(theta)[..., None, None]
+    out = np.eye(3) + s * cross + (1.0 - c) * (cross @ cross)
+    out[small] = np.eye(3)
+    return out
 
 
 def register_frame(
@@ -156,33 +186,42 @@ def register_frame(
         RMS point-to-plane distance of the kept correspondences (voxels).
     """
     n_b = templates.n_bodies
-    p, pn, body = templates.points, templates.normals, templates.body
-    counts = np.bincount(body, minlength=n_b)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    present = counts > 0
     rot = rotations.copy()
     trans = translations.copy()
     residual = np.zeros(n_b)
     target = tree.data
-    if len(target) == 0 or len(p) == 0:
+    if len(target) == 0 or len(templates.points) == 0:
         return rot, trans, residual
+    p, pn, valid = templates.padded()
+    counts = valid.sum(axis=1)
+    present = counts > 0
+    rows = np.arange(n_b)
     for _ in range(params.iterations):
-        x = np.einsum("nij,nj->ni", rot[body], p) + trans[body]
-        xn = np.einsum("nij,nj->ni", rot[body], pn)
-        dist, idx = tree.query(x, k=1)
-        y = target[idx]
-        n = xn
-        med = _segment_median(dist, starts, counts)
-        keep = dist <= np.maximum(params.trim_factor * med, params.min_trim_voxels)[body]
+        rt = rot.transpose(0, 2, 1)
+        x = p @ rt + trans[:, None, :]  # [B, M, 3]
+        n = pn @ rt
+        found, idx = tree.query(x[valid], k=1)
+        dist = np.full(valid.shape, np.inf)
+        dist[valid] = found
+        y = x.copy()
+        y[valid] = target[idx]
+        # Median per body (the upper middle element; padding sorts last).
+        med = np.sort(dist, axis=1)[rows, counts // 2]
+        med[~present] = 0.0
+        keep = dist <= np.maximum(params.trim_factor * med, params.min_trim_voxels)[:, None]
         w = keep.astype(float)
-        wsum = _segment_sum(w, starts, counts)
-        centre = _segment_sum(w[:, None] * x, starts, counts) / np.maximum(wsum, 1e-9)[:, None]
-        d = x - centre[body]
-        a = np.concatenate([np.cross(d, n), n], axis=1)  # [P, 6]
-        r = np.einsum("ni,ni->n", n, y - x)
-        ata = _segment_sum((w[:, None, None] * a[:, :, None] * a[:, None, :]).reshape(-1, 36),
-                           starts, counts).reshape(n_b, 6, 6)
-        atb = _segment_sum(w[:, None] * a * r[:, None], starts, counts)
+        wsum = w.sum(axis=1)
+        centre = np.einsum("bm,bmi->bi", w, x) / np.maximum(wsum, 1e-9)[:, None]
+        d = x - centre[:, None, :]
+        a = np.empty(d.shape[:2] + (6,))  # [B, M, 6]: (d × n, n), the cross product written out
+        a[..., 0] = d[..., 1] * n[..., 2] - d[..., 2] * n[..., 1]
+        a[..., 1] = d[..., 2] * n[..., 0] - d[..., 0] * n[..., 2]
+        a[..., 2] = d[..., 0] * n[..., 1] - d[..., 1] * n[..., 0]
+        a[..., 3:] = n
+        r = np.einsum("bmi,bmi->bm", n, y - x)
+        aw = a * w[..., None]
+        ata = aw.transpose(0, 2, 1) @ a
+        atb = np.einsum("bmi,bm->bi", aw, r)
         scale = np.trace(ata, axis1=1, axis2=2) / 6.0
         ata += (params.damping * np.maximum(scale, 1e-9))[:, None, None] * np.eye(6)
         good = present & (wsum >= 6)
@@ -192,27 +231,8 @@ def register_frame(
         rw = rodrigues(delta[:, :3])
         rot = np.einsum("bij,bjk->bik", rw, rot)
         trans = np.einsum("bij,bj->bi", rw, trans - centre) + centre + delta[:, 3:]
-        residual = np.sqrt(_segment_sum(w * r**2, starts, counts) / np.maximum(wsum, 1e-9))
+        residual = np.sqrt(np.einsum("bm,bm->b", w, r**2) / np.maximum(wsum, 1e-9))
     return rot, trans, residual
-
-
-def _segment_sum(values: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """Sums of consecutive segments (empty segments give 0)."""
-    out = np.zeros((len(counts),) + values.shape[1:])
-    nz = counts > 0
-    if nz.any():
-        out[nz] = np.add.reduceat(values, starts[nz], axis=0)
-    return out
-
-
-def _segment_median(values: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """Medians of consecutive segments (the upper middle element; 0 if empty)."""
-    seg = np.repeat(np.arange(len(counts)), counts)
-    order = np.lexsort((values, seg))
-    out = np.zeros(len(counts))
-    nz = counts > 0
-    out[nz] = values[order[starts[nz] + counts[nz] // 2]]
-    return out
 
 
 def register_sequence(
