@@ -120,6 +120,11 @@ def normalised_radius(points: np.ndarray, ell: EllipsoidSet) -> np.ndarray:
     return np.sqrt(np.einsum("nki,nki->nk", local, local))
 
 
+#: Added to the depth of a point in an ellipsoid of another group: far beyond any
+#: real depth, small enough to leave those depths exact in double precision.
+_OTHER_GROUP = 1e12
+
+
 def assign(points: np.ndarray, ell: EllipsoidSet, point_group: np.ndarray | None = None,
            ell_group: np.ndarray | None = None) -> np.ndarray:
     """Index of the ellipsoid in which each point lies relatively deepest.
@@ -135,24 +140,30 @@ def assign(points: np.ndarray, ell: EllipsoidSet, point_group: np.ndarray | None
     label = np.full(n, -1, dtype=np.intp)
     if n == 0 or k == 0:
         return label
-    origin = points.mean(axis=0)
+    origin = ell.centers.mean(axis=0)
     x = points - origin
     c = ell.centers - origin
     a = np.einsum("kij,kj,klj->kil", ell.axes, 1.0 / ell.radii**2, ell.axes)
     ac = np.einsum("kij,kj->ki", a, c)
-    coef = np.concatenate([
+    coef = [
         a[:, [0, 1, 2], [0, 1, 2]],
         2.0 * a[:, [0, 0, 1], [1, 2, 2]],
         -2.0 * ac,
         np.einsum("ki,ki->k", c, ac)[:, None],
-    ], axis=1)  # [K, 10]
+    ]
+    if point_group is not None:
+        # Groups as more monomials: a point's own-group indicator times a huge
+        # penalty for the ellipsoids of other groups (exact zeros elsewhere).
+        groups = np.unique(ell_group)
+        coef.append(np.where(ell_group[:, None] == groups[None, :], 0.0, _OTHER_GROUP))
+    coef = np.concatenate(coef, axis=1)  # [K, 10 + groups]
     chunk = max(1, (1 << 22) // k)  # bounds the [points, K] block
     for s in range(0, n, chunk):
         xs = x[s : s + chunk]
-        mono = np.concatenate([xs * xs, xs[:, [0, 0, 1]] * xs[:, [1, 2, 2]], xs, np.ones((len(xs), 1))], axis=1)
-        q = mono @ coef.T
+        mono = [xs * xs, xs[:, [0, 0, 1]] * xs[:, [1, 2, 2]], xs, np.ones((len(xs), 1))]
         if point_group is not None:
-            q[point_group[s : s + chunk, None] != ell_group[None, :]] = np.inf
+            mono.append((point_group[s : s + chunk, None] == groups[None, :]).astype(float))
+        q = np.concatenate(mono, axis=1) @ coef.T
         label[s : s + chunk] = np.argmin(q, axis=1)
     return label
 
