@@ -71,11 +71,15 @@ class FrameVoxels:
         """A weighted subset of the voxels for fitting and tracking.
 
         Every surface voxel is kept (the fitting error D is measured on them); the
-        interior, which only contributes to the moments, is taken on a lattice of
-        stride s (each kept voxel standing for s³) with s the smallest stride that
-        keeps at most ``interior_share`` interior samples per surface voxel. The
-        number of points, and the cost of what follows, then grows with the
-        subject's surface rather than its volume, at any voxel size.
+        interior, which only contributes to the moments, is pooled in blocks of
+        s³ voxels, each block one sample at the centroid of its interior voxels
+        weighted by their number, with s the smallest block size that keeps at
+        most ``interior_share`` interior samples per surface voxel. The number of
+        points, and the cost of what follows, then grows with the subject's
+        surface rather than its volume, at any voxel size. Pooling (rather than
+        keeping one voxel in s³ with weight s³) keeps the first moments exact, so
+        a piece's centroid moves smoothly with the subject instead of jumping as
+        lattice voxels enter and leave it.
         """
         surface = self.surface
         n_surf = int(surface.sum())
@@ -84,18 +88,23 @@ class FrameVoxels:
         while n_int / stride**3 > interior_share * max(n_surf, 1):
             stride += 1
         if stride == 1:
-            index = np.arange(self.n_occupied)
-        else:
-            on_lattice = np.all(self.occupied % stride == 0, axis=1)
-            index = np.flatnonzero(surface | on_lattice)
-        weights = np.where(surface[index], 1.0, float(stride**3)).astype(np.float32)
+            return VoxelSample(points=self.occupied.astype(np.float32), surface=surface.copy(),
+                               weights=np.ones(self.n_occupied, np.float32), stride=1)
+        inner = self.occupied[~surface].astype(np.int64)
+        block = inner // stride
+        span = block.max(axis=0) + 1 if len(block) else np.ones(3, np.int64)
+        key = (block[:, 0] * span[1] + block[:, 1]) * span[2] + block[:, 2]
+        _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+        inverse = inverse.reshape(-1)
+        centroids = np.stack([np.bincount(inverse, inner[:, i], len(counts)) for i in range(3)], axis=1)
+        centroids /= counts[:, None]
+        n_blocks = len(counts)
         return VoxelSample(
-            index=index,
             # float32 holds voxel indices exactly and halves what a long
             # sequence keeps in memory; arithmetic with it promotes to float64.
-            points=self.occupied[index].astype(np.float32),
-            surface=surface[index],
-            weights=weights,
+            points=np.concatenate([self.occupied[surface], centroids]).astype(np.float32),
+            surface=np.concatenate([np.ones(n_surf, bool), np.zeros(n_blocks, bool)]),
+            weights=np.concatenate([np.ones(n_surf), counts]).astype(np.float32),
             stride=stride,
         )
 
@@ -106,18 +115,15 @@ class VoxelSample:
 
     Attributes
     ----------
-    index : ndarray [S] int
-        Rows of `FrameVoxels.occupied` taken.
     points : ndarray [S, 3] float
-        Their voxel coordinates.
+        Voxel coordinates: the surface voxels, then the interior blocks' centroids.
     surface : ndarray [S] bool
     weights : ndarray [S] float
         Voxels each sample stands for.
     stride : int
-        Interior lattice stride.
+        Edge of the interior blocks.
     """
 
-    index: np.ndarray
     points: np.ndarray
     surface: np.ndarray
     weights: np.ndarray
