@@ -47,6 +47,9 @@ class RegistrationParameters:
         Tikhonov damping of the 6×6 point-to-plane system, relative to its mean
         eigenvalue: motions the surface does not constrain (the spin of a
         cylinder, a slide along it) stay where the starting pose put them.
+    repair_factor : float
+        A body whose residual in a frame exceeds this many times its median
+        residual is registered again from the neighbouring frames' poses (0: off).
     """
 
     iterations: int = 3
@@ -55,6 +58,7 @@ class RegistrationParameters:
     trim_factor: float = 2.5
     min_trim_voxels: float = 1.5
     damping: float = 1e-3
+    repair_factor: float = 1.5
 
 
 @dataclass
@@ -270,4 +274,34 @@ def register_sequence(
     done = progress(map_ordered(one, frames, workers), "registration", show, len(frames))
     for t, (r, tr, rs) in zip(frames, done):
         rot[t], trans[t], res[t] = r, tr, rs
+    if params.repair_factor > 0:
+        _repair(templates, surfaces, rot, trans, res, frames, params)
     return BodyMotion(rot, trans), res
+
+
+def _repair(templates: Templates, surfaces: FrameSurfaces, rot: np.ndarray, trans: np.ndarray,
+            res: np.ndarray, frames: list[int], params: RegistrationParameters) -> None:
+    """Re-register, from the neighbouring frames' poses, the bodies whose fit in a
+    frame is far worse than in most frames (in place).
+
+    Each frame starts from its own ellipsoid pose, which is wrong where the
+    ellipsoids were (two legs in contact, a limb against the torso); ICP then
+    settles on a wrong pose with a residual well above the body's usual one.
+    Sweeping forward and then backward, such a pose is replaced by the one
+    registered from the previous (next) frame's pose, when that fits better, so
+    a run of bad frames is bridged from either end.
+    """
+    if len(frames) < 3:
+        return
+    typical = np.median(res[frames], axis=0)
+    limit = params.repair_factor * np.maximum(typical, 1e-6)
+    for sweep in (frames, frames[::-1]):
+        for prev, t in zip(sweep[:-1], sweep[1:]):
+            bad = res[t] > limit
+            if not bad.any() or np.all(res[prev][bad] > limit[bad]):
+                continue
+            start_r, start_t = rot[t].copy(), trans[t].copy()
+            start_r[bad], start_t[bad] = rot[prev][bad], trans[prev][bad]
+            r, tr, rs = register_frame(templates, surfaces.tree(t), start_r, start_t, params)
+            better = bad & (rs < res[t])
+            rot[t][better], trans[t][better], res[t][better] = r[better], tr[better], rs[better]
