@@ -96,9 +96,9 @@ def test_robot_arm_bodies(robot_arm):
     assert robot_arm.ev.n_found >= 1
 
 
-@pytest.mark.xfail(strict=False, reason="algorithm quality: the arm gives 4 of its 5 joints for "
-                   "generator seed 0 (the flange missed; 1-5 over seeds 0-5) and the quadruped 5 of "
-                   "10 at 128³")
+@pytest.mark.xfail(strict=False, reason="algorithm quality: at 128³ the arm gives 4 of its 5 "
+                   "joints (the waist missed; 16 of 20 over generator seeds 0-3) and the quadruped "
+                   "4 of 10 (19 of 40)")
 def test_quadruped_or_robot_arm_all_joints_found(robot_arm, quadruped):
     found = {r.subject: (r.ev.n_found, r.ev.n_gt_joints) for r in (robot_arm, quadruped)}
     assert any(n == total for n, total in found.values()), found

@@ -139,8 +139,6 @@ def test_cmu_walk_gives_a_skeleton_with_hips_and_knees(cmu):
     assert ev.mean_error_voxels is not None and ev.mean_error_voxels <= 3.0
 
 
-@pytest.mark.xfail(strict=False, reason="algorithm quality: when this test was written, 3 of the "
-                   "4 hips and knees are found (varies between 2 and 4 with the lead's changes)")
 def test_cmu_walk_all_hips_and_knees_found(cmu):
     _, _, _, legs = cmu
     assert all(j.found for j in legs.values()), {n: j.error_voxels for n, j in legs.items()}

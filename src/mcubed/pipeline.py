@@ -16,7 +16,7 @@ gets its own thresholds from its own extent and statistics, so small parts are
 resolved as finely as the whole subject.
 
 Only a weighted sample of each frame's voxels is kept between stages (all surface
-voxels plus a lattice of the interior, see `FrameVoxels.sample`); the volumes are
+voxels plus the interior pooled in blocks, see `FrameVoxels.sample`); the volumes are
 read a second time at the end to label every occupied voxel, so memory stays
 bounded by the samples, not the volumes.
 """
