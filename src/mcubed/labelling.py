@@ -155,11 +155,11 @@ def refine_reference_labels(
         if len(mine) == 0:
             continue
         # Candidates: voxels within ``reach`` of the body's own.
-        lo = mine.min(axis=0) - pad
-        mask = np.zeros(tuple(mine.max(axis=0) - lo + pad + 1), bool)
-        mask[tuple((mine - lo).T)] = True
+        corner = mine.min(axis=0) - pad
+        mask = np.zeros(tuple(mine.max(axis=0) - corner + pad + 1), bool)
+        mask[tuple((mine - corner).T)] = True
         near = ndimage.distance_transform_edt(~mask) <= reach
-        cand = np.flatnonzero(lookup(near, lo, x, False))
+        cand = np.flatnonzero(lookup(near, corner, x, False))
         pts = x[cand]
         inside = np.zeros(len(pts))
         for t, (lo, crop) in frames.items():

@@ -386,7 +386,8 @@ def discover_bodies(samples: Samples, params: Parameters, timer: _Timer, show: b
     return passes, bodies
 
 
-def _keep_parent_boundaries(body_of_path: np.ndarray, labels0: np.ndarray, parent_bodies: np.ndarray) -> np.ndarray:
+def _keep_parent_boundaries(body_of_path: np.ndarray, labels0: np.ndarray,
+                            parent_bodies: np.ndarray) -> np.ndarray:
     """Split a remainder pass's bodies along the boundaries the previous pass found.
 
     A remainder is re-analysed with finer thresholds, but its smaller ellipsoids

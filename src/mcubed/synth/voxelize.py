@@ -11,7 +11,8 @@ import numpy as np
 from ..volumes import DEFAULT_FPS, DEFAULT_UP, Grid, make_grid
 from .model import ArticulatedModel, Primitive
 
-__all__ = ["fit_grid", "fit_grid_voxel_size", "mesh_topology", "voxelize_mesh", "voxelize_model", "voxelize_primitives"]
+__all__ = ["fit_grid", "fit_grid_voxel_size", "mesh_topology", "voxelize_mesh", "voxelize_model",
+           "voxelize_primitives"]
 
 
 def fit_grid(
@@ -45,16 +46,10 @@ def fit_grid(
     -------
     Grid
     """
-    lo = np.asarray(points_min, dtype=float).reshape(3)
-    hi = np.asarray(points_max, dtype=float).reshape(3)
     resolution = int(resolution)
     if resolution < 1:
         raise ValueError(f"resolution must be positive, got {resolution}")
-    if margin < 0:
-        raise ValueError(f"margin must be non-negative, got {margin}")
-    extent = float(np.max(hi - lo))
-    if not np.isfinite(extent) or extent < 0:
-        raise ValueError("points_max must not be below points_min")
+    lo, hi, extent = _box(points_min, points_max, margin)
     if extent == 0.0:  # a single point still gets a usable grid
         extent = 1.0
     edge = extent * (1.0 + 2.0 * margin)
@@ -85,19 +80,25 @@ def fit_grid_voxel_size(
     margin, fps, up
         As in `fit_grid`.
     """
-    lo = np.asarray(points_min, dtype=float).reshape(3)
-    hi = np.asarray(points_max, dtype=float).reshape(3)
     if not (np.isfinite(voxel_size) and voxel_size > 0):
         raise ValueError(f"voxel size must be positive, got {voxel_size}")
-    if margin < 0:
-        raise ValueError(f"margin must be non-negative, got {margin}")
-    if np.any(hi < lo):
-        raise ValueError("points_max must not be below points_min")
-    pad = margin * float(np.max(hi - lo))
+    lo, hi, extent = _box(points_min, points_max, margin)
+    pad = margin * extent
     shape = np.maximum(np.ceil((hi - lo + 2 * pad) / voxel_size).astype(int), 1)
     centre = 0.5 * (lo + hi)
     origin = centre - 0.5 * (shape - 1) * voxel_size  # centre of voxel (0, 0, 0)
     return make_grid(tuple(int(n) for n in shape), origin, voxel_size, fps, up)
+
+
+def _box(points_min, points_max, margin: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Validated corners of a world box and its largest extent."""
+    lo = np.asarray(points_min, dtype=float).reshape(3)
+    hi = np.asarray(points_max, dtype=float).reshape(3)
+    if margin < 0:
+        raise ValueError(f"margin must be non-negative, got {margin}")
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) or np.any(hi < lo):
+        raise ValueError("points_max must not be below points_min")
+    return lo, hi, float(np.max(hi - lo))
 
 
 # --------------------------------------------------------------------------- models
