@@ -79,6 +79,16 @@ class Templates:
     n_bodies: int
     _padded: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
+    def take(self, bodies: np.ndarray) -> "Templates":
+        """The templates of some bodies, renumbered 0, 1, ... in the given order."""
+        bodies = np.asarray(bodies, dtype=np.int64)
+        rank = np.full(self.n_bodies, -1, dtype=np.int64)
+        rank[bodies] = np.arange(len(bodies))
+        new = rank[self.body]
+        order = np.flatnonzero(new >= 0)
+        order = order[np.argsort(new[order], kind="stable")]
+        return Templates(self.points[order], self.normals[order], new[order], len(bodies))
+
     def padded(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Points and normals as [B, M, 3] arrays, one row per body padded to the
         largest body's M points, and the [B, M] mask of real points: per-body
@@ -300,8 +310,9 @@ def _repair(templates: Templates, surfaces: FrameSurfaces, rot: np.ndarray, tran
             bad = res[t] > limit
             if not bad.any() or np.all(res[prev][bad] > limit[bad]):
                 continue
-            start_r, start_t = rot[t].copy(), trans[t].copy()
-            start_r[bad], start_t[bad] = rot[prev][bad], trans[prev][bad]
-            r, tr, rs = register_frame(templates, surfaces.tree(t), start_r, start_t, params)
-            better = bad & (rs < res[t])
-            rot[t][better], trans[t][better], res[t][better] = r[better], tr[better], rs[better]
+            ids = np.flatnonzero(bad)
+            r, tr, rs = register_frame(templates.take(ids), surfaces.tree(t), rot[prev][ids],
+                                       trans[prev][ids], params)
+            better = rs < res[t][ids]
+            ids = ids[better]
+            rot[t][ids], trans[t][ids], res[t][ids] = r[better], tr[better], rs[better]
