@@ -121,9 +121,16 @@ examples:
   mcubed run volumes.npz --out result/ --matching paper --grouping seed --curve paper
   mcubed run volumes.npz --out result/ --split-fraction 0.02 --no-iterative --json
 
+  mcubed run scan.nii.gz --out result/            # 4-D NIfTI (or NRRD, binvox frames)
+  mcubed run horse.npz --out result/ --voxel-size 0.02   # mesh sequence, voxelised
+
 INPUT is an .npz with occupancy [T, X, Y, Z] (bool or integer), origin [3],
 voxel_size and optional fps and up, or a folder of per-frame .npy volumes with a
-grid.json holding the same metadata (see the README, "Input contract").
+grid.json holding the same metadata (see the README, "Input contract"). Other
+kinds are detected from the path: NRRD, NIfTI and binvox files (or folders of
+them), mesh sequences (.npz of vertices and faces, or a folder of per-frame
+.obj/.ply/.off/.stl/.glb) and point clouds (.npz of points and point_offsets, or
+a folder of per-frame .ply/.xyz), the last two voxelised (--voxel-size).
 DIR receives motion.npz, ellipsoids.npz and skeleton.bvh; it is written
 atomically (complete or not at all) and replaces an earlier result in DIR.
 """
@@ -181,9 +188,10 @@ def build_parser() -> argparse.ArgumentParser:
             "motion.npz, ellipsoids.npz and skeleton.bvh, then print a summary."),
         epilog=_RUN_EXAMPLES,
     )
-    run.add_argument("input", metavar="INPUT", help=".npz volume sequence or folder of .npy frames")
+    run.add_argument("input", metavar="INPUT", help="volume sequence, volume files, meshes or point clouds")
     run.add_argument("--out", "-o", metavar="DIR", required=True, help="output folder")
     _add_output_flags(run)
+    _add_voxel_flags(run)
     fit = run.add_argument_group("step 1: ellipsoid fitting (split and merge stages)")
     fit.add_argument("--split-fraction", type=_fraction, metavar="F",
                      help=f"T_split as a fraction of the subject's largest radius (default {d.fit.split_fraction:g})")
@@ -234,6 +242,22 @@ def build_parser() -> argparse.ArgumentParser:
                                "results do not depend on it")
     run.set_defaults(func=cmd_run)
 
+    # ---- convert
+    conv = sub.add_parser(
+        "convert", parents=[common], formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="write any input as a volume-sequence .npz (the input contract)",
+        description=textwrap.fill(
+            "Read any input mcubed runs on (volume files, meshes, point clouds; see "
+            "'mcubed run --help') and write it as an .npz volume sequence."),
+        epilog="examples:\n  mcubed convert scan.nrrd -o volumes.npz\n"
+               "  mcubed convert meshes/ -o volumes.npz --voxel-size 0.01\n",
+    )
+    conv.add_argument("input", metavar="INPUT", help="volume files, meshes or point clouds")
+    conv.add_argument("--out", "-o", metavar="FILE", required=True, help="the .npz to write")
+    conv.add_argument("--quiet", "-q", action="store_true", help="print nothing")
+    _add_voxel_flags(conv)
+    conv.set_defaults(func=cmd_convert)
+
     # ---- demo
     demo = sub.add_parser(
         "demo", parents=[common], formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -276,6 +300,27 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", action="store_true", help="print the figures as JSON")
     ev.set_defaults(func=cmd_evaluate)
     return parser
+
+
+def _add_voxel_flags(p: argparse.ArgumentParser) -> None:
+    from .inputs import DEFAULT_RESOLUTION
+
+    g = p.add_argument_group("meshes and point clouds")
+    g.add_argument("--voxel-size", type=_positive, metavar="S",
+                   help="voxel edge in the input's world units (default: the longest extent "
+                        "over all frames / --resolution)")
+    g.add_argument("--resolution", type=_int_at_least(8, 2048), metavar="N", default=DEFAULT_RESOLUTION,
+                   help=f"voxels along the longest extent when no voxel size is given (default {DEFAULT_RESOLUTION})")
+    g.add_argument("--fps", type=_positive, metavar="F",
+                   help="frame rate for inputs that record none (default 15)")
+    g.add_argument("--up", type=int, choices=(0, 1, 2),
+                   help="world up axis for inputs that record none (default 2)")
+
+
+def _voxel_options(args: argparse.Namespace):
+    from .inputs import VoxelOptions
+
+    return VoxelOptions(voxel_size=args.voxel_size, resolution=args.resolution, fps=args.fps, up=args.up)
 
 
 def _add_output_flags(p: argparse.ArgumentParser) -> None:
@@ -454,8 +499,8 @@ def _json_default(o):
 
 def cmd_run(args: argparse.Namespace) -> int:
     from .export import write_result
+    from .inputs import open_input
     from .pipeline import run
-    from .volumes import open_volumes
 
     params = parameters_from_args(args)
     input_path = Path(args.input)
@@ -465,7 +510,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if input_path.exists() and _same_or_inside(input_path, out_dir):
         raise McubedError(f"{out_dir}: the output folder would replace the input {input_path}")
     start = time.perf_counter()
-    volumes = open_volumes(input_path)
+    volumes = open_input(input_path, _voxel_options(args))
     read_seconds = time.perf_counter() - start
     start = time.perf_counter()
     result = run(volumes, params, show_progress=not args.quiet)
@@ -478,6 +523,33 @@ def cmd_run(args: argparse.Namespace) -> int:
         _print_json(summary)
     elif not args.quiet:
         print(format_run_summary(summary))
+    return 0
+
+
+def cmd_convert(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .inputs import input_kind, open_input
+    from .volumes import save_volumes
+
+    input_path, out = Path(args.input), Path(args.out)
+    if out.suffix.lower() != ".npz":
+        raise McubedError(f"{out}: the output must be an .npz file")
+    if out.is_dir():
+        raise McubedError(f"{out}: is a folder")
+    if input_path.exists() and out.resolve() == input_path.resolve():
+        raise McubedError(f"{out}: would overwrite the input")
+    kind = input_kind(input_path)
+    volumes = open_input(input_path, _voxel_options(args))
+    occupancy = np.empty((volumes.n_frames,) + volumes.grid.shape, dtype=bool)
+    for t in range(volumes.n_frames):
+        occupancy[t] = volumes.frame(t)
+    save_volumes(out, occupancy, volumes.grid)
+    if not args.quiet:
+        g = volumes.grid
+        print(f"{input_path} ({kind}) -> {out}: {volumes.n_frames} frames of "
+              f"{'×'.join(map(str, g.shape))} voxels of {g.voxel_size:g}, origin {list(g.origin)}, "
+              f"fps {g.fps:g}, up {g.up}")
     return 0
 
 

@@ -21,7 +21,7 @@ import math
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -159,6 +159,30 @@ class VolumeSequence:
     source: Path
     _array: np.ndarray | None = field(default=None, repr=False)
     _files: list[Path] | None = field(default=None, repr=False)
+    _reader: Callable[[int], np.ndarray] | None = field(default=None, repr=False)
+
+    @classmethod
+    def from_reader(cls, read: Callable[[int], np.ndarray], n_frames: int, grid: Grid,
+                    source: str | Path, frame_sources: list[Path] | None = None) -> "VolumeSequence":
+        """A sequence whose frame ``t`` is ``read(t)`` (a [X, Y, Z] array on ``grid``),
+        produced on demand: for the other input kinds of `mcubed.inputs`.
+
+        Parameters
+        ----------
+        read : callable
+            Frame index to occupancy; it raises `InputError` for unreadable frames.
+        n_frames : int
+        grid : Grid
+        source : str or Path
+            Named in error messages.
+        frame_sources : list of Path, optional
+            The file of each frame, if there is one per frame.
+        """
+        _check_frame_count(n_frames, source)
+        seq = cls(grid=grid, n_frames=n_frames, source=Path(str(source)), _files=frame_sources,
+                  _reader=read)
+        seq._check_not_all_empty()
+        return seq
 
     @classmethod
     def from_array(cls, occupancy: np.ndarray, grid: Grid, source: str | Path = "<array>"):
@@ -181,6 +205,11 @@ class VolumeSequence:
             raise IndexError(t)
         if self._array is not None:
             vol = self._array[t]
+        elif self._reader is not None:
+            vol = np.asarray(self._reader(t))
+            if vol.shape != self.grid.shape:
+                raise InputError(self.frame_source(t),
+                                 f"frame {t} has shape {vol.shape}, not the grid's {self.grid.shape}")
         else:
             assert self._files is not None
             path = self._files[t]
