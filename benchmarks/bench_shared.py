@@ -1,7 +1,9 @@
 """The pipeline on the real recordings in ``../shared/data`` (not part of the repo).
 
 * horse gallop mesh sequence (Sumner & Popović): voxelised solid, run with the
-  defaults; prints the bodies, the skeleton tree and the bone lengths.
+  defaults; prints the bodies, the skeleton tree and the bone lengths, and how
+  well the recovered body motion moves the mesh's own vertices, beside the best
+  single rigid motion of the whole mesh (`mcubed.evaluate.mesh_reconstruction`).
 * CMU 131_01 walk: a capsule body driven by the BVH, voxelised on a studio-like
   box grid of 2 cm voxels around the whole walk (``--cmu-voxel``), run with the
   defaults and scored against the BVH's own joints.
@@ -21,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from mcubed.bvh import read_bvh
-from mcubed.evaluate import evaluate, format_evaluation
+from mcubed.evaluate import evaluate, format_evaluation, mesh_reconstruction
 from mcubed.export import motion_arrays
 from mcubed.pipeline import run
 from mcubed.synth.bvh_body import bvh_model
@@ -56,6 +58,10 @@ def horse(data: Path, resolution: int) -> None:
     print(f"horse gallop, {occ.shape[0]} frames at {resolution}³ (voxelised in {vox:.1f} s): "
           f"{result.n_bodies} bodies, {seconds:.1f} s ({1000 * seconds / occ.shape[0]:.0f} ms/frame)")
     print(describe(result))
+    rec = mesh_reconstruction(mesh.vertices, result.body_transforms, np.argwhere(occ[0]),
+                              result.voxel_labels[: result.voxel_label_offsets[1]], grid)
+    print(f"  mesh vertices moved by the bodies: RMS {rec.bodies:.1f} ‰ of the bounding-box diagonal "
+          f"({rec.n_bodies} bodies), one rigid motion of the whole mesh: {rec.rigid:.1f} ‰")
 
 
 def cmu(data: Path, voxel_size: float) -> None:

@@ -294,3 +294,28 @@ def test_bad_result_files(tmp_path):
     res["joint_positions"] = res["joint_positions"][:, :, :2]
     with pytest.raises(InputError, match="joint_positions"):
         evaluate(res, gt)
+
+
+def test_mesh_reconstruction_against_one_rigid_motion():
+    from mcubed.evaluate import mesh_reconstruction
+    from mcubed.volumes import make_grid
+
+    # Two rigid halves of a point set: the left one still, the right one turning
+    # about the origin; bodies given by which half a voxel lies in.
+    grid = make_grid((20, 10, 10), (-10.0, -5.0, -5.0), 1.0)
+    occupied = np.argwhere(np.ones(grid.shape, bool))
+    labels = (occupied[:, 0] >= 10).astype(np.int64)
+    rng = np.random.default_rng(3)
+    v0 = rng.uniform([-9.5, -4.5, -4.5], [9.5, 4.5, 4.5], size=(400, 3))
+    right = v0[:, 0] >= -0.5  # vertex x >= voxel 10's lower face
+    transforms = np.tile(np.eye(4), (5, 2, 1, 1))
+    vertices = np.repeat(v0[None], 5, axis=0)
+    for t in range(5):
+        a = np.radians(10.0 * t)
+        r = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        transforms[t, 1, :3, :3] = r
+        vertices[t, right] = v0[right] @ r.T
+    rec = mesh_reconstruction(vertices, transforms, occupied, labels, grid)
+    assert rec.n_bodies == 2
+    assert rec.bodies == pytest.approx(0.0, abs=1e-9)
+    assert rec.rigid > 10.0  # one rigid motion cannot follow both halves

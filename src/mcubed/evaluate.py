@@ -36,9 +36,11 @@ __all__ = [
     "Evaluation",
     "JointMatch",
     "KEY_JOINT_WORDS",
+    "MeshReconstruction",
     "evaluate",
     "evaluation_dict",
     "format_evaluation",
+    "mesh_reconstruction",
 ]
 
 KEY_JOINT_WORDS = ("shoulder", "elbow", "hip", "knee")
@@ -577,3 +579,68 @@ def format_evaluation(ev: Evaluation) -> str:
         f"  result {_f(ev.accel_pred, '.4g')}, ground truth {_f(ev.accel_gt, '.4g')}, ratio {_f(ev.accel_ratio, '.2f')}",
     ]
     return "\n".join(lines)
+
+
+@dataclass
+class MeshReconstruction:
+    """How well the recovered bodies move a mesh whose vertices correspond over time.
+
+    Errors are 1000 × RMS vertex distance / diagonal of the first frame's bounding
+    box (per mille of the subject's size).
+
+    Attributes
+    ----------
+    bodies : float
+        Per mille error of the vertices moved by the recovered body transforms,
+        each vertex following the body of the voxel nearest to it in frame 0.
+    rigid : float
+        The same for the best single rigid motion of the whole mesh per frame
+        (what a method without bodies could do at best).
+    n_bodies : int
+        Bodies the vertices were given to.
+    """
+
+    bodies: float
+    rigid: float
+    n_bodies: int
+
+
+def mesh_reconstruction(vertices: np.ndarray, body_transforms: np.ndarray, occupied0: np.ndarray,
+                        labels0: np.ndarray, grid) -> MeshReconstruction:
+    """Score recovered body motion on a mesh sequence (see `MeshReconstruction`).
+
+    Parameters
+    ----------
+    vertices : ndarray [T, V, 3]
+        True vertex positions (world units).
+    body_transforms : ndarray [T, B, 4, 4]
+        World poses of the recovered bodies (``motion.npz``).
+    occupied0 : ndarray [M, 3] int
+        Occupied voxels of frame 0 of the voxelised mesh.
+    labels0 : ndarray [M] int
+        Their bodies (−1 unassigned).
+    grid : Grid
+        The voxel grid.
+    """
+    from scipy.spatial import cKDTree
+
+    from .bodies import kabsch
+
+    v = np.asarray(vertices, dtype=float)
+    keep = labels0 >= 0
+    _, nearest = cKDTree(occupied0[keep]).query(grid.to_voxel(v[0]), k=1)
+    body = labels0[keep][nearest]
+    m = np.asarray(body_transforms, dtype=float)
+    rel = m @ np.linalg.inv(m[0])[None]  # [T, B, 4, 4]: frame 0 -> frame t
+    per_vertex = rel[:, body]  # [T, V, 4, 4]
+    moved = np.einsum("tvij,vj->tvi", per_vertex[..., :3, :3], v[0]) + per_vertex[..., :3, 3]
+    diag = float(np.linalg.norm(np.ptp(v[0], axis=0)))
+    err_bodies = np.sqrt(np.mean(np.sum((moved - v) ** 2, axis=-1)))
+    # Best rigid motion of all vertices per frame (Kabsch about the centroids).
+    c = v.mean(axis=1)
+    a, b = v[0] - c[0], v - c[:, None]
+    r = kabsch(np.einsum("tvi,vj->tij", b, a))
+    rigid = np.einsum("tij,vj->tvi", r, a) + c[:, None] - v
+    err_rigid = np.sqrt(np.mean(np.sum(rigid**2, axis=-1)))
+    return MeshReconstruction(bodies=1000.0 * err_bodies / diag, rigid=1000.0 * err_rigid / diag,
+                              n_bodies=int(np.unique(body).size))
