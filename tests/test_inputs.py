@@ -250,3 +250,20 @@ def test_run_takes_a_nifti_sequence(tmp_path):
                  str(tmp_path / "arm.nii.gz"))
     assert main(["run", str(tmp_path / "arm.nii.gz"), "--out", str(tmp_path / "out"), "-q"]) == 0
     assert {p.name for p in (tmp_path / "out").iterdir()} == {"motion.npz", "ellipsoids.npz", "skeleton.bvh"}
+
+
+def test_fuzzed_inputs_give_clean_errors():
+    """A fixed-seed round of the loaders' fuzzer (benchmarks/fuzz_inputs.py runs
+    longer ones): damaged files of every kind are read or refused in one line."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "fuzz_inputs", Path(__file__).resolve().parents[1] / "benchmarks" / "fuzz_inputs.py")
+    fuzz_inputs = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fuzz_inputs)
+    counts = fuzz_inputs.fuzz(cases=160, seed=7, timeout=20.0)
+    outcomes = {o for (_, o) in counts}
+    assert sum(counts.values()) == 160
+    assert outcomes <= {"accepted", "clean error"}, counts
+    assert sum(n for (_, o), n in counts.items() if o == "clean error") > 100

@@ -187,6 +187,8 @@ def _load_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64)
     if len(faces) == 0 or vertices.ndim != 2 or vertices.shape[1] != 3:
         raise InputError(path, "the mesh has no triangles")
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= len(vertices):
+        raise InputError(path, "face indices out of range")
     if not np.all(np.isfinite(vertices)):
         raise InputError(path, "mesh vertices must be finite")
     return vertices, faces
@@ -330,6 +332,8 @@ def _is_point_cloud(path: Path) -> bool:
     for line in header.splitlines():
         words = line.split()
         if len(words) >= 3 and words[0] == b"element" and words[1] == b"face":
+            if not words[2].isdigit():
+                raise InputError(path, "PLY header has a bad face count")
             return int(words[2]) == 0
     return True
 
@@ -363,7 +367,7 @@ def _npz_keys(path: Path) -> set[str]:
     try:
         with zipfile.ZipFile(path) as zf:
             return {n[:-4] for n in zf.namelist() if n.endswith(".npy")}
-    except (OSError, zipfile.BadZipFile):
+    except Exception:  # zipfile raises many types for damaged archives
         return {"occupancy"}  # open_volumes gives the precise error
 
 

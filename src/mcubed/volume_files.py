@@ -161,6 +161,8 @@ def _read_nrrd(path: Path):
             raise InputError(path, "NRRD space directions must be 3-D vectors")
     else:
         spacings = header.get("spacings")
+        if spacings is not None and len(spacings) != len(sizes):
+            raise InputError(path, f"NRRD has {len(spacings)} spacings for {len(sizes)} axes")
         if len(sizes) == 4:
             time_axis = 3
         spatial = [i for i in range(len(sizes)) if i != time_axis]
@@ -184,6 +186,19 @@ def _read_nrrd(path: Path):
 
 
 def _read_nifti(path: Path):
+    import logging
+
+    # nibabel logs what it repairs in a damaged header; mcubed's messages are its own.
+    logger = logging.getLogger("nibabel")
+    level = logger.level
+    logger.setLevel(logging.CRITICAL)
+    try:
+        return _read_nifti_quietly(path)
+    finally:
+        logger.setLevel(level)
+
+
+def _read_nifti_quietly(path: Path):
     import nibabel
 
     try:
