@@ -499,3 +499,32 @@ def test_demo_interrupted_keeps_finished_subjects_only(tmp_path, capsys, monkeyp
     assert (out / "robot_arm" / "result" / "motion.npz").is_file()
     assert not (out / "human").exists()
     assert [p.name for p in out.iterdir()] == ["robot_arm"]  # no hidden partial folder
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("signame, code, word", [("SIGTERM", 143, "terminated"), ("SIGINT", 130, "interrupted")])
+def test_a_stopped_run_leaves_no_output_and_says_so(tmp_path, signame, code, word):
+    """A run stopped by a signal (Ctrl-C, or a scheduler's SIGTERM) removes what it
+    was writing and prints one line."""
+    import signal
+    import time
+
+    from mcubed.synth.render import render_sequence
+    from mcubed.synth.subjects import human
+
+    occ, grid, _ = render_sequence(human(n_frames=150), resolution=128)
+    save_volumes(tmp_path / "long.npz", occ, grid)
+    out = tmp_path / "out"
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1] / "src"))
+    proc = subprocess.Popen([sys.executable, "-m", "mcubed", "run", str(tmp_path / "long.npz"),
+                             "--out", str(out), "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=env)
+    time.sleep(3.0)
+    assert proc.poll() is None, "the run ended before it could be stopped"
+    proc.send_signal(getattr(signal, signame))
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == code
+    assert stdout == ""
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"mcubed: {word}; ") and "Traceback" not in stderr, stderr
+    _no_output(out)

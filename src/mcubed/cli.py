@@ -15,6 +15,7 @@ import argparse
 import json
 import math
 import os
+import signal
 import sys
 import textwrap
 import time
@@ -680,6 +681,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 pass
     parser = build_parser()
     args: argparse.Namespace | None = None
+    # SIGTERM (a scheduler or 'kill' stopping the run) ends it like Ctrl-C: the
+    # output being written is removed and the run says so.
+    previous = _catch_sigterm()
     try:
         try:
             args = parser.parse_args(argv)
@@ -696,12 +700,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             traceback.print_exc()
         print(f"{PROG}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, _Terminated) as exc:
         if debug:
             traceback.print_exc()
         note = getattr(args, "interrupt_note", "no output written")
-        print(f"{PROG}: interrupted; {note}", file=sys.stderr)
-        return 130
+        print(f"{PROG}: {'terminated' if isinstance(exc, _Terminated) else 'interrupted'}; {note}",
+              file=sys.stderr)
+        return 143 if isinstance(exc, _Terminated) else 130
     except BrokenPipeError:
         # The reader of stdout went away (e.g. '| head'): not an error of ours.
         try:
@@ -715,6 +720,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{PROG}: internal error: {type(exc).__name__}: {_one_line(exc)} "
               f"(run with --debug for the traceback)", file=sys.stderr)
         return 1
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+class _Terminated(BaseException):
+    """SIGTERM arrived (a BaseException, like KeyboardInterrupt, so that only the
+    clean-up code sees it)."""
+
+
+def _catch_sigterm():
+    """Turn SIGTERM into `_Terminated` (in the main thread only); returns the
+    previous handler, or None where signals cannot be set."""
+
+    def handler(signum, frame):
+        raise _Terminated()
+
+    try:
+        return signal.signal(signal.SIGTERM, handler)
+    except (ValueError, OSError, AttributeError):  # not the main thread, or no SIGTERM
+        return None
 
 
 __all__ = ["ParameterError", "UsageError", "build_parser", "main", "parameters_from_args"]
