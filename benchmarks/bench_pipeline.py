@@ -10,6 +10,7 @@ Usage::
     python benchmarks/bench_pipeline.py --subjects human --resolutions 128
     python benchmarks/bench_pipeline.py --json results.json
     python benchmarks/bench_pipeline.py --repeat 1          # one run per case (quicker)
+    python benchmarks/bench_pipeline.py --resolutions 128 --seeds 0,1,2,3 --repeat 1
 
 Times are wall-clock seconds of this process on this machine; the rendering of
 the volumes is not counted.
@@ -39,8 +40,9 @@ STAGES = ("surface", "split", "merge", "matching", "identification", "registrati
           "skeleton", "labelling")
 
 
-def bench(subject: str, resolution: int, frames: int, params: Parameters, repeat: int = 1) -> dict:
-    seq = SUBJECTS[subject](n_frames=frames)
+def bench(subject: str, resolution: int, frames: int, params: Parameters, repeat: int = 1,
+          seed: int = 0) -> dict:
+    seq = SUBJECTS[subject](n_frames=frames, seed=seed)
     occupancy, grid, gt = render_sequence(seq, resolution=resolution)
     volumes = VolumeSequence.from_array(occupancy, grid, source=f"<{subject} {resolution}³>")
     # The result is deterministic; repeats only steady the timing (the median
@@ -55,6 +57,7 @@ def bench(subject: str, resolution: int, frames: int, params: Parameters, repeat
     ev = evaluate(motion_arrays(result), gt)
     return {
         "subject": subject,
+        "seed": seed,
         "resolution": resolution,
         "frames": frames,
         "voxels_per_frame": int(occupancy[0].sum()),
@@ -86,22 +89,48 @@ def print_row(r: dict) -> None:
         print(f"{'':16s}missed: {', '.join(r['missed'])}")
 
 
+def print_summary(rows: list[dict]) -> None:
+    """Totals over the seeds of one subject and grid."""
+    r0 = rows[0]
+    found = sum(r["joints_found"] for r in rows)
+    true = sum(r["joints_true"] for r in rows)
+    key = sum(r["key_found"] for r in rows)
+    key_true = sum(r["key_true"] for r in rows)
+    errors = [r["mean_error_voxels"] for r in rows if r["mean_error_voxels"] is not None]
+    fs = [r["f_measure"] for r in rows if r["f_measure"] is not None]
+    print(f"{r0['subject']:10s} {r0['resolution']:4d}³  over seeds {','.join(str(r['seed']) for r in rows)}: "
+          f"joints {found}/{true}  key {key}/{key_true}  mean error {_fmt(np.mean(errors) if errors else None)} vox  "
+          f"mean F {_fmt(np.mean(fs) if fs else None, '.3f')}  "
+          f"{np.median([r['ms_per_frame'] for r in rows]):.1f} ms/frame (median)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--subjects", default=",".join(SUBJECTS), help="comma-separated subject names")
     ap.add_argument("--resolutions", default="64,128,256", help="comma-separated grid sizes")
     ap.add_argument("--frames", type=int, default=90)
     ap.add_argument("--repeat", type=int, default=3, help="runs per case; the median time is reported")
+    ap.add_argument("--seeds", default="0",
+                    help="comma-separated generator seeds (differently phased motions); "
+                         "with several, a line of totals per subject and grid follows")
     ap.add_argument("--json", help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
     rows = []
     print(PAPER_TABLE_1)
+    seeds = [int(v) for v in args.seeds.split(",")]
     for subject in args.subjects.split(","):
         for res in (int(r) for r in args.resolutions.split(",")):
-            row = bench(subject, res, args.frames, Parameters(), args.repeat)
-            print_row(row)
-            sys.stdout.flush()
-            rows.append(row)
+            group = []
+            for seed in seeds:
+                row = bench(subject, res, args.frames, Parameters(), args.repeat, seed)
+                if len(seeds) > 1:
+                    print(f"seed {seed}:", end=" ")
+                print_row(row)
+                sys.stdout.flush()
+                group.append(row)
+            if len(seeds) > 1:
+                print_summary(group)
+            rows += group
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(rows, fh, indent=2, default=lambda o: o.item() if isinstance(o, np.generic) else str(o))
