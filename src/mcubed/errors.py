@@ -31,5 +31,12 @@ class InputError(McubedError):
         super().__init__(problem if source is None else f"{source}: {problem}")
 
 
+def reason(exc: BaseException) -> str:
+    """A library's exception as a short phrase for an `InputError`: its type and
+    the first line of its message."""
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+
+
 class ParameterError(McubedError):
     """An option value outside what the pipeline accepts."""

@@ -30,7 +30,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from .errors import InputError
+from .errors import InputError, reason
 from .volume_files import open_volume_file, open_volume_folder, volume_kind
 from .volumes import DEFAULT_FPS, DEFAULT_UP, Grid, VolumeSequence, open_volumes
 
@@ -182,7 +182,7 @@ def _load_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     try:
         mesh = trimesh.load(str(path), force="mesh", process=False)
     except Exception as exc:
-        raise InputError(path, f"not a readable mesh ({_reason(exc)})") from None
+        raise InputError(path, f"not a readable mesh ({reason(exc)})") from None
     vertices = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), dtype=np.float64)
     faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), dtype=np.int64)
     if len(faces) == 0 or vertices.ndim != 2 or vertices.shape[1] != 3:
@@ -278,14 +278,14 @@ def _load_points(path: Path) -> np.ndarray:
         try:
             pts = np.loadtxt(path, ndmin=2, usecols=(0, 1, 2))
         except Exception as exc:
-            raise InputError(path, f"not a readable .xyz point list ({_reason(exc)})") from None
+            raise InputError(path, f"not a readable .xyz point list ({reason(exc)})") from None
     else:
         import trimesh
 
         try:
             cloud = trimesh.load(str(path), process=False)
         except Exception as exc:
-            raise InputError(path, f"not a readable point cloud ({_reason(exc)})") from None
+            raise InputError(path, f"not a readable point cloud ({reason(exc)})") from None
         pts = np.asarray(getattr(cloud, "vertices", np.zeros((0, 3))), dtype=np.float64)
     return _check_points(pts, path)
 
@@ -300,7 +300,7 @@ def _load_point_npz(path: Path) -> list[np.ndarray]:
     except InputError:
         raise
     except Exception as exc:
-        raise InputError(path, f"not a readable point-cloud .npz ({_reason(exc)})") from None
+        raise InputError(path, f"not a readable point-cloud .npz ({reason(exc)})") from None
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise InputError(path, f"points must be [N, 3], got shape {pts.shape}")
     if (offsets.ndim != 1 or offsets.size < 2 or offsets.dtype.kind not in "ui" or offsets[0] != 0
@@ -327,7 +327,7 @@ def _is_point_cloud(path: Path) -> bool:
         with open(path, "rb") as fh:
             head = fh.read(4096)
     except OSError as exc:
-        raise InputError(path, f"cannot read ({_reason(exc)})") from None
+        raise InputError(path, f"cannot read ({reason(exc)})") from None
     header = head.split(b"end_header")[0]
     for line in header.splitlines():
         words = line.split()
@@ -370,6 +370,3 @@ def _npz_keys(path: Path) -> set[str]:
     except Exception:  # zipfile raises many types for damaged archives
         return {"occupancy"}  # open_volumes gives the precise error
 
-
-def _reason(exc: BaseException) -> str:
-    return " ".join(str(exc).split())[:160] or type(exc).__name__

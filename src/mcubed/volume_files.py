@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, reason
 from .volumes import MAX_VOXELS_PER_FRAME, Grid, VolumeSequence, make_grid
 
 __all__ = ["VOLUME_SUFFIXES", "open_volume_file", "open_volume_folder", "volume_kind"]
@@ -142,7 +142,7 @@ def _read_nrrd(path: Path):
     try:
         header = nrrd.read_header(str(path))
     except Exception as exc:
-        raise InputError(path, f"not a readable NRRD header ({_reason(exc)})") from None
+        raise InputError(path, f"not a readable NRRD header ({reason(exc)})") from None
     sizes = [int(s) for s in header.get("sizes", [])]
     if len(sizes) not in (3, 4):
         raise InputError(path, f"NRRD must be 3-D or 4-D, got {len(sizes)}-D")
@@ -175,7 +175,7 @@ def _read_nrrd(path: Path):
     try:
         data, _ = nrrd.read(str(path))
     except Exception as exc:
-        raise InputError(path, f"cannot read the NRRD data ({_reason(exc)})") from None
+        raise InputError(path, f"cannot read the NRRD data ({reason(exc)})") from None
     if data.shape != tuple(sizes):
         raise InputError(path, f"NRRD data of shape {data.shape} differ from its sizes {tuple(sizes)}")
     frames = data[None] if time_axis is None else np.moveaxis(data, time_axis, 0)
@@ -204,7 +204,7 @@ def _read_nifti_quietly(path: Path):
     try:
         img = nibabel.load(str(path))
     except Exception as exc:
-        raise InputError(path, f"not a readable NIfTI file ({_reason(exc)})") from None
+        raise InputError(path, f"not a readable NIfTI file ({reason(exc)})") from None
     shape = tuple(int(s) for s in img.shape)
     if len(shape) == 5 and shape[4] == 1:
         shape = shape[:4]
@@ -215,7 +215,7 @@ def _read_nifti_quietly(path: Path):
     try:
         data = np.asanyarray(img.dataobj).reshape(shape)
     except Exception as exc:
-        raise InputError(path, f"cannot read the NIfTI data ({_reason(exc)})") from None
+        raise InputError(path, f"cannot read the NIfTI data ({reason(exc)})") from None
     frames = data[None] if data.ndim == 3 else np.moveaxis(data, 3, 0)
     fps = None
     if len(shape) == 4:
@@ -235,7 +235,7 @@ def _read_binvox(path: Path):
     try:
         raw = path.read_bytes()
     except OSError as exc:
-        raise InputError(path, f"cannot read ({_reason(exc)})") from None
+        raise InputError(path, f"cannot read ({reason(exc)})") from None
     header, dims, translate, scale = {}, None, None, None
     pos = 0
     for _ in range(16):  # the header is a few short lines, ending with 'data'
@@ -299,10 +299,6 @@ def _forwards(frames: np.ndarray, origin: np.ndarray, steps: np.ndarray, path: P
             steps[a] = -steps[a]
             frames = np.flip(frames, axis=1 + a)
     return np.ascontiguousarray(frames), np.vstack([origin, steps]), None
-
-
-def _reason(exc: BaseException) -> str:
-    return " ".join(str(exc).split())[:160] or type(exc).__name__
 
 
 _READERS = {"nrrd": _read_nrrd, "nifti": _read_nifti, "binvox": _read_binvox}

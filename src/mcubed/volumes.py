@@ -25,7 +25,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, reason
 
 DEFAULT_FPS = 15.0
 DEFAULT_UP = 2
@@ -216,7 +216,7 @@ class VolumeSequence:
             try:
                 vol = np.load(path, allow_pickle=False)
             except Exception as exc:  # numpy raises many types for corrupt files
-                raise InputError(path, f"cannot read volume ({_reason(exc)})") from None
+                raise InputError(path, f"cannot read volume ({reason(exc)})") from None
             if vol.shape != self.grid.shape:
                 raise InputError(path, f"frame shape {vol.shape} differs from {self.grid.shape}")
         return np.ascontiguousarray(vol if vol.dtype == bool else vol != 0)
@@ -293,7 +293,7 @@ def _open_npz(path: Path) -> VolumeSequence:
     try:
         archive = np.load(path, allow_pickle=False)
     except Exception as exc:
-        raise InputError(path, f"not a readable .npz archive ({_reason(exc)})") from None
+        raise InputError(path, f"not a readable .npz archive ({reason(exc)})") from None
     if not isinstance(archive, np.lib.npyio.NpzFile):
         raise InputError(path, "not a readable .npz archive")
     with archive:
@@ -312,13 +312,13 @@ def _open_npz(path: Path) -> VolumeSequence:
                 try:
                     meta[key] = archive[key]
                 except Exception as exc:
-                    raise InputError(path, f"cannot read '{key}' ({_reason(exc)})") from None
+                    raise InputError(path, f"cannot read '{key}' ({reason(exc)})") from None
         grid = make_grid(shape[1:], meta["origin"], meta["voxel_size"], meta.get("fps"),
                          meta.get("up"), source=path)
         try:
             occupancy = archive["occupancy"]
         except Exception as exc:
-            raise InputError(path, f"cannot read 'occupancy' ({_reason(exc)})") from None
+            raise InputError(path, f"cannot read 'occupancy' ({reason(exc)})") from None
     seq = VolumeSequence(grid=grid, n_frames=shape[0], source=path, _array=occupancy)
     seq._check_not_all_empty()
     return seq
@@ -330,7 +330,7 @@ def _npz_member_header(path: Path, key: str) -> tuple[tuple[int, ...], np.dtype]
         with zipfile.ZipFile(path) as zf, zf.open(key + ".npy") as fh:
             shape, dtype, _ = _read_npy_header(fh)
     except Exception as exc:
-        raise InputError(path, f"cannot read the header of '{key}' ({_reason(exc)})") from None
+        raise InputError(path, f"cannot read the header of '{key}' ({reason(exc)})") from None
     return tuple(shape), dtype
 
 
@@ -341,7 +341,7 @@ def _open_folder(path: Path) -> VolumeSequence:
     try:
         meta = json.loads(meta_path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(meta_path, f"not valid JSON ({_reason(exc)})") from None
+        raise InputError(meta_path, f"not valid JSON ({reason(exc)})") from None
     if not isinstance(meta, dict):
         raise InputError(meta_path, "must hold a JSON object")
     for key in ("origin", "voxel_size"):
@@ -355,7 +355,7 @@ def _open_folder(path: Path) -> VolumeSequence:
             with open(f, "rb") as fh:
                 fshape, dtype, header_end = _read_npy_header(fh)
         except Exception as exc:
-            raise InputError(f, f"not a readable .npy volume ({_reason(exc)})") from None
+            raise InputError(f, f"not a readable .npy volume ({reason(exc)})") from None
         _check_dtype(dtype, f)
         if len(fshape) != 3:
             raise InputError(f, f"a frame must be 3-D [X, Y, Z], got shape {tuple(fshape)}")
@@ -417,7 +417,3 @@ def _check_frame_count(n: int, source) -> None:
     if n == 1:
         raise InputError(source, "only one frame: at least 2 are needed to see motion")
 
-
-def _reason(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
