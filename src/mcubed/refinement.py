@@ -18,7 +18,7 @@ voxel is unexplained beyond ``noise_factor`` times that, never below
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy import ndimage
@@ -49,6 +49,9 @@ class RefineParameters:
     merge_extra : float
         Neighbouring bodies are one when a single pose leaves at most this
         fraction more of either one's surface unexplained than their own poses.
+    merge_iterations : int
+        ICP iterations of the pose two bodies would share in the merge test (it
+        starts from the larger body's registered pose, already close).
     min_body : float
         Bodies with fewer reference voxels than this fraction of the subject's are
         given to the neighbour they touch most.
@@ -64,6 +67,7 @@ class RefineParameters:
     min_part: float = 0.004
     max_rounds: int = 3
     merge_extra: float = 0.03
+    merge_iterations: int = 2
     min_body: float = 0.008
     probe_frames: int = 24
 
@@ -310,10 +314,12 @@ def _one_body(points, normals, labels, small, large, motion, surfaces, probe, re
     both = np.concatenate([sel_s, sel_l])
     tpl = Templates(points[both], normals[both], np.zeros(both.size, np.int64), 1)
 
+    shared_reg = replace(reg, iterations=params.merge_iterations)
+
     def shared(t: int) -> np.ndarray:
         tree = surfaces.tree(t)
         r, tr, _ = register_frame(tpl, tree, motion.rotations[t, large][None],
-                                  motion.translations[t, large][None], reg)
+                                  motion.translations[t, large][None], shared_reg)
         return tree.query(points[both] @ r[0].T + tr[0], k=1)[0]
 
     joint = np.stack(list(map_ordered(shared, probe)))
