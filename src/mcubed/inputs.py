@@ -209,7 +209,6 @@ def _point_sequence(path: Path, options: VoxelOptions) -> VolumeSequence:
         def frame_points(t: int) -> np.ndarray:
             return _load_points(files[t])
 
-        clouds = None
         n_frames = len(files)
     else:
         files = None
@@ -219,15 +218,15 @@ def _point_sequence(path: Path, options: VoxelOptions) -> VolumeSequence:
         def frame_points(t: int) -> np.ndarray:
             return clouds[t]
 
-    bounds, spacing = [], []
+    bounds = []
     for t in range(n_frames):
         pts = frame_points(t)
         bounds.append((pts.min(axis=0), pts.max(axis=0)))
         if t == 0:
-            spacing.append(_spacing(pts))
+            spacing = _spacing(pts)
     grid = _fit_grid(bounds, options, options.fps or DEFAULT_FPS, path)
     # Gaps of the sampling, in voxels, bridged by a ball of that radius.
-    radius = int(np.ceil(2.0 * spacing[0] / grid.voxel_size))
+    radius = int(np.ceil(2.0 * spacing / grid.voxel_size))
 
     def frame(t: int) -> np.ndarray:
         return voxelize_points(frame_points(t), grid, radius)
