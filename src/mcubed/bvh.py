@@ -699,7 +699,7 @@ def _parse_hierarchy(tk: _Tokens):
     if tok.upper() != "ROOT":
         raise tk.error(line, f"expected 'ROOT', got '{_show(tok)}'")
     joint(-1, line)
-    while (nxt := tk.peek()) is not None:
+    while tk.peek() is not None:
         tok, line = tk.next("'ROOT'")
         if tok.upper() != "ROOT":
             raise tk.error(line, f"expected 'ROOT' or 'MOTION', got '{_show(tok)}'")

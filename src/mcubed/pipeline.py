@@ -277,7 +277,6 @@ def run_passes(groups: list[Samples], params: Parameters, timer: _Timer, depth: 
         lab0, ell0 = merge_stage(p0, s0, lab0, th.t_merge, fit, weights=w0)
         start = timer.add("merge", start)
         first.append((th, lab0.astype(np.int16), ell0))
-    n_t = groups[0].n_frames
     label = "matching" if depth == 0 else f"matching (parts, level {depth})"
     results = []
     if match.method == "paper":
