@@ -313,9 +313,10 @@ def _add_voxel_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--resolution", type=_int_at_least(8, 2048), metavar="N", default=DEFAULT_RESOLUTION,
                    help=f"voxels along the longest extent when no voxel size is given (default {DEFAULT_RESOLUTION})")
     g.add_argument("--fps", type=_positive, metavar="F",
-                   help="frame rate for inputs that record none (default 15)")
+                   help="frame rate for meshes, point clouds and NRRD/NIfTI/binvox files that record "
+                        "none (default 15; a volume .npz or grid.json keeps its own)")
     g.add_argument("--up", type=int, choices=(0, 1, 2),
-                   help="world up axis for inputs that record none (default 2)")
+                   help="world up axis for the same inputs (default 2)")
 
 
 def _voxel_options(args: argparse.Namespace):
