@@ -570,6 +570,7 @@ def run(
         ref_occupied,
         ref_labels,
         sizes,
+        frames=crops,
     )
     # Renumber bodies in tree order: root first, parents before children.
     order = np.array(skeleton.order)

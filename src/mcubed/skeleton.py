@@ -32,6 +32,7 @@ import numpy as np
 
 from .bodies import BodyMotion
 from .fitting import _FORWARD_26
+from .labelling import lookup
 from .matching import Paths
 
 JOINT_METHODS = ("motion", "paper")
@@ -149,6 +150,54 @@ def contact_centers(points: np.ndarray, labels: np.ndarray, pairs: list[tuple[in
     return {p: s / n for p, (s, n) in sums.items()}
 
 
+def shared_centers(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,
+                   frames: dict[int, tuple[np.ndarray, np.ndarray]],
+                   pairs: list[tuple[int, int]], min_fraction: float = 0.95) -> dict:
+    """Centroid of the voxels that either of two bodies' motions explains.
+
+    A reference voxel of body ``p`` or ``c`` is shared when, carried by the pose
+    of ``p`` and by the pose of ``c``, it lands on an occupied voxel in at least
+    ``min_fraction`` of ``frames``: a part of revolution about a hinge (a
+    turntable's drum, a wrist's shaft) is such a region. Along a hinge axis the
+    motion does not say where the joint is, and so do not the voxels: every point
+    of the shared region is equally possible, and its centroid is the choice
+    that is off by least in the worst case.
+
+    Parameters
+    ----------
+    points, labels : ndarray
+        Reference voxels and their body.
+    motion : BodyMotion
+    frames : dict
+        ``t -> (lo, occupancy crop)`` of the frames to test.
+    pairs : list of (int, int)
+
+    Returns
+    -------
+    dict
+        ``(min, max)`` body pair -> centroid [3], for pairs that share voxels.
+    """
+    out = {}
+    if not frames:
+        return out
+    x = points.astype(float)
+    for p, c in pairs:
+        idx = np.flatnonzero((labels == p) | (labels == c))
+        if not len(idx):
+            continue
+        held = np.zeros(len(idx))
+        for t, (lo, crop) in frames.items():
+            ok = np.ones(len(idx), dtype=bool)
+            for b in (p, c):
+                moved = x[idx] @ motion.rotations[t, b].T + motion.translations[t, b]
+                ok &= lookup(crop, lo, moved, False)
+            held += ok
+        shared = held >= min_fraction * len(frames)
+        if shared.any():
+            out[tuple(sorted((p, c)))] = x[idx[shared]].mean(axis=0)
+    return out
+
+
 def solve_joint(
     motion: BodyMotion, parent: int, child: int, prior: np.ndarray,
     min_ratio: float = 0.02, iterations: int = 3,
@@ -202,6 +251,7 @@ def build_skeleton(
     reference_points: np.ndarray,
     reference_labels: np.ndarray,
     sizes: np.ndarray,
+    frames: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> Skeleton:
     """Topology and reference-frame joints of the identified bodies.
 
@@ -215,6 +265,10 @@ def build_skeleton(
         Voxels and their body in the reference frame (contact centres).
     sizes : ndarray [B]
         Voxel count of each body (the largest is the root).
+    frames : dict, optional
+        ``t -> (lo, occupancy crop)`` of a few frames. Where given, directions of
+        a joint that the motion leaves open come from the centroid of the region
+        both bodies' motions explain (`shared_centers`) instead of the contact.
     """
     n = len(sizes)
     contact = np.zeros((n, n), dtype=np.int64)
@@ -224,6 +278,8 @@ def build_skeleton(
     parents, order = spanning_tree(contact, root)
     pairs = [(int(parents[c]), c) for c in range(n) if parents[c] >= 0]
     centres = contact_centers(reference_points, reference_labels, pairs)
+    if frames:
+        centres.update(shared_centers(reference_points, reference_labels, motion, frames, pairs))
     joints = np.zeros((n, 3))
     residuals = np.zeros(n)
     ref = reference_points.astype(float)
