@@ -23,6 +23,7 @@ import time
 import numpy as np
 
 from mcubed import pipeline
+from mcubed.parallel import Threads
 from mcubed.synth.render import render_sequence
 from mcubed.synth.subjects import SUBJECTS
 from mcubed.volumes import VolumeSequence
@@ -69,9 +70,9 @@ def main(argv=None) -> int:
     lab_args = captured["label"]
 
     stages = {
-        "surface": lambda w: pipeline.sample_sequence(working, pipeline._Timer(), False, w)[0].points,
-        "registration": lambda w: real_register(*reg_args, **{**reg_kwargs, "workers": w})[0].rotations,
-        "labelling": lambda w: real_label(*lab_args[:4], w)[0],
+        "surface": lambda w: pipeline.sample_sequence(working, pipeline._Timer(), False, Threads(w))[0].points,
+        "registration": lambda w: real_register(*reg_args, **{**reg_kwargs, "engine": Threads(w)})[0].rotations,
+        "labelling": lambda w: real_label(*lab_args[:4], Threads(w))[0],
     }
     print(f"{args.subject} at {args.resolution}³, {args.frames} frames; ms per frame (median of "
           f"{args.repeat}), 1 thread against {args.workers}")

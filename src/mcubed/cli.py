@@ -241,6 +241,10 @@ def build_parser() -> argparse.ArgumentParser:
         perf.add_argument("--workers", type=_int_at_least(1, 1024), metavar="N",
                           help="threads for the per-frame stages (default: all cores); "
                                "results do not depend on it")
+        perf.add_argument("--dask", metavar="ADDRESS",
+                          help="run the per-frame stages on a dask.distributed cluster: a "
+                               "scheduler address (tcp://host:8786), or 'local' / 'local:N' for "
+                               "N worker processes here; results are identical to a local run")
     run.set_defaults(func=cmd_run)
 
     # ---- convert
@@ -515,7 +519,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     volumes = open_input(input_path, _voxel_options(args))
     read_seconds = time.perf_counter() - start
     start = time.perf_counter()
-    result = run(volumes, params, show_progress=not args.quiet)
+    if getattr(args, "dask", None):
+        from .parallel import DaskEngine
+
+        with DaskEngine(args.dask) as engine:
+            result = run(volumes, params, show_progress=not args.quiet, engine=engine)
+    else:
+        result = run(volumes, params, show_progress=not args.quiet)
     run_seconds = time.perf_counter() - start
     start = time.perf_counter()
     write_result(result, out_dir)

@@ -35,7 +35,9 @@ from .fitting import FitParameters, Thresholds, adjacency, merge_stage, split_st
 from .identification import GROUPINGS, IDENTIFICATION_CURVES, IdentifyParameters, identify_bodies
 from .matching import MATCHING_METHODS, MatchParameters, Paths, match_frame_paper, predict, track_frame
 from .labelling import ReferenceLabels, label_frame, nearest_labels, refine_reference_labels
-from .parallel import map_ordered
+from .parallel import DaskEngine, Threads
+
+Engine = Threads | DaskEngine
 from .progress import progress
 from .refinement import RefineParameters, merge_and_prune, refine_bodies
 from .registration import FrameSurfaces, RegistrationParameters, Templates, register_sequence
@@ -219,14 +221,16 @@ class _Timer:
         return now
 
 
-def _sample_frame(volume: np.ndarray, t: int, source):
-    fv = frame_voxels(volume)
+def _sample_frame(t: int, volumes):
+    """Task of the surface stage: frame ``t``'s weighted sample (and, for the
+    reference frame, its surface normals)."""
+    fv = frame_voxels(volumes.frame(t))
     if fv.n_occupied == 0:
-        raise InputError(source, f"frame {t} is empty (no occupied voxel)")
+        raise InputError(volumes.frame_source(t), f"frame {t} is empty (no occupied voxel)")
     return fv.sample(), fv.n_occupied, fv.surface_normals() if t == 0 else None
 
 
-def sample_sequence(volumes: VolumeSequence, timer: _Timer, show: bool, workers: int | None = None):
+def sample_sequence(volumes: VolumeSequence, timer: _Timer, show: bool, engine: Engine):
     """Read every frame once and keep its weighted voxel sample.
 
     Returns
@@ -240,12 +244,8 @@ def sample_sequence(volumes: VolumeSequence, timer: _Timer, show: bool, workers:
     pts, surf, wts, n_occ = [], [], [], []
     start = time.perf_counter()
     frames = range(volumes.n_frames)
-
-    def one(t: int):
-        return _sample_frame(volumes.frame(t), t, volumes.frame_source(t))
-
-    for t, (s, n, normals) in zip(frames, progress(map_ordered(one, frames, workers), "surface", show,
-                                                                len(frames))):
+    done = engine.map(_sample_frame, frames, volumes=volumes)
+    for t, (s, n, normals) in zip(frames, progress(done, "surface", show, len(frames))):
         pts.append(s.points)
         surf.append(s.surface)
         wts.append(s.weights)
@@ -479,6 +479,7 @@ def run(
     volumes: VolumeSequence,
     params: Parameters | None = None,
     show_progress: bool = False,
+    engine: Engine | None = None,
 ) -> Result:
     """Run steps 1–4 on a volume sequence.
 
@@ -490,6 +491,9 @@ def run(
         Defaults hold across subjects, scales and voxel sizes.
     show_progress : bool
         Show progress bars on stderr.
+    engine : Threads or DaskEngine, optional
+        Where the per-frame stages run (`mcubed.parallel`); default: threads of
+        this process, ``params.workers`` of them.
 
     Returns
     -------
@@ -498,12 +502,12 @@ def run(
     params = params or Parameters()
     params.validate()
     timer = _Timer()
-    workers = params.workers
+    engine = engine or Threads(params.workers)
     start = time.perf_counter()
     source = volumes
     volumes = working_volumes(source, params.max_extent)
     timer.add("surface", start)
-    samples, n_occupied, normals0 = sample_sequence(volumes, timer, show_progress, workers)
+    samples, n_occupied, normals0 = sample_sequence(volumes, timer, show_progress, engine)
     t_count = samples.n_frames
 
     passes, found = discover_bodies(samples, params, timer, show_progress)
@@ -540,7 +544,7 @@ def run(
     ref_labels = nearest_labels(ref_occupied.astype(float), samples.points[0], labels0)
     templates = Templates.from_labels(ref_surface, normals0, ref_labels[ref_voxels.surface],
                                       n_bodies, reg.max_template_points)
-    motion, _ = register_sequence(templates, surfaces, motion, reg, workers=workers, show=show_progress)
+    motion, _ = register_sequence(templates, surfaces, motion, reg, engine=engine, show=show_progress)
     probe = np.unique(np.linspace(0, t_count - 1, min(t_count, params.refine.probe_frames)).round().astype(int))
     probe = [int(t) for t in probe if t != 0]
     crops = {}
@@ -557,7 +561,7 @@ def run(
     templates = Templates.from_labels(ref_surface, normals0, ref_labels[ref_voxels.surface], n_bodies,
                                       reg.max_template_points)
     motion, residuals = register_sequence(templates, surfaces, motion, reg,
-                                          iterations=reg.refine_iterations, workers=workers,
+                                          iterations=reg.refine_iterations, engine=engine,
                                           show=show_progress)
     start = timer.add("registration", start)
 
@@ -601,7 +605,7 @@ def run(
     body_transforms = _world_transforms(motion, grid)
     start = timer.add("skeleton", start)
 
-    labels, offsets = label_voxels(volumes, reference, motion, show_progress, workers)
+    labels, offsets = label_voxels(volumes, reference, motion, show_progress, engine)
     timer.add("labelling", start)
 
     names = body_names(skeleton, joints_vox[0], grid.up)
@@ -649,27 +653,29 @@ def _world_transforms(motion: BodyMotion, grid: Grid) -> np.ndarray:
     return m
 
 
+def _label_frame(t: int, source: VolumeSequence, factor: int, reference: ReferenceLabels,
+                 motion: BodyMotion) -> np.ndarray:
+    """Task of the labelling stage: the body of each occupied input voxel of frame ``t``."""
+    occupied = occupied_voxels(source.frame(t))
+    if factor == 1:
+        return label_frame(occupied, reference, motion, t)
+    # Every input voxel takes the label of the working voxel it falls in.
+    blocks = occupied.astype(np.int64) // factor
+    key = (blocks[:, 0] * (1 << 21) + blocks[:, 1]) * (1 << 21) + blocks[:, 2]
+    uniq, inverse = np.unique(key, return_inverse=True)
+    first = np.zeros(uniq.size, dtype=np.int64)
+    first[inverse[::-1]] = np.arange(len(key))[::-1]
+    return label_frame(blocks[first], reference, motion, t)[inverse]
+
+
 def label_voxels(volumes: WorkingVolumes, reference: ReferenceLabels, motion: BodyMotion, show: bool,
-                 workers: int | None = None):
+                 engine: Engine):
     """Body of every occupied voxel of the input (at its own resolution), frames
     concatenated in flatnonzero order, and the offsets of the frames."""
-
-    f = volumes.factor
-
-    def one(t: int) -> np.ndarray:
-        occupied = occupied_voxels(volumes.source.frame(t))
-        if f == 1:
-            return label_frame(occupied, reference, motion, t)
-        # Every input voxel takes the label of the working voxel it falls in.
-        blocks = occupied.astype(np.int64) // f
-        key = (blocks[:, 0] * (1 << 21) + blocks[:, 1]) * (1 << 21) + blocks[:, 2]
-        uniq, inverse = np.unique(key, return_inverse=True)
-        first = np.zeros(uniq.size, dtype=np.int64)
-        first[inverse[::-1]] = np.arange(len(key))[::-1]
-        return label_frame(blocks[first], reference, motion, t)[inverse]
-
     frames = range(volumes.n_frames)
-    parts = list(progress(map_ordered(one, frames, workers), "labelling", show, len(frames)))
+    done = engine.map(_label_frame, frames, source=volumes.source, factor=volumes.factor,
+                      reference=reference, motion=motion)
+    parts = list(progress(done, "labelling", show, len(frames)))
     offsets = np.zeros(len(parts) + 1, dtype=np.int64)
     offsets[1:] = np.cumsum([len(p) for p in parts])
     out = np.concatenate(parts).astype(np.int16) if parts else np.zeros(0, np.int16)

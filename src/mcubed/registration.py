@@ -22,7 +22,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .bodies import BodyMotion
-from .parallel import map_ordered
+from .parallel import Threads
 from .progress import progress
 
 
@@ -142,6 +142,11 @@ class FrameSurfaces:
     def __len__(self) -> int:
         return len(self.points)
 
+    def __getstate__(self) -> dict:
+        # Trees are rebuilt where they are needed (a worker process): cheaper
+        # than sending them.
+        return {"points": self.points, "_trees": {}}
+
     def tree(self, t: int) -> cKDTree:
         tree = self._trees.get(t)
         if tree is None:
@@ -256,7 +261,7 @@ def register_sequence(
     params: RegistrationParameters,
     reference: int = 0,
     iterations: int | None = None,
-    workers: int | None = None,
+    engine=None,
     show: bool = False,
 ) -> tuple[BodyMotion, np.ndarray]:
     """Refine every frame's poses (the reference frame stays the identity).
@@ -265,6 +270,8 @@ def register_sequence(
     ----------
     surfaces : FrameSurfaces
         Surface voxels of every frame.
+    engine : Threads or DaskEngine, optional
+        Where the frames are registered (default: threads on all cores).
 
     Returns
     -------
@@ -278,15 +285,21 @@ def register_sequence(
     res = np.zeros(rot.shape[:2])
     frames = [t for t in range(len(surfaces)) if t != reference and len(surfaces.points[t])]
 
-    def one(t: int):
-        return register_frame(templates, surfaces.tree(t), rot[t], trans[t], params)
-
-    done = progress(map_ordered(one, frames, workers), "registration", show, len(frames))
+    engine = engine or Threads()
+    done = engine.map(_register_one, frames, templates=templates, surfaces=surfaces, rotations=rot,
+                      translations=trans, params=params)
+    done = progress(done, "registration", show, len(frames))
     for t, (r, tr, rs) in zip(frames, done):
         rot[t], trans[t], res[t] = r, tr, rs
     if params.repair_factor > 0:
         _repair(templates, surfaces, rot, trans, res, frames, params)
     return BodyMotion(rot, trans), res
+
+
+def _register_one(t: int, templates: Templates, surfaces: FrameSurfaces, rotations: np.ndarray,
+                  translations: np.ndarray, params: RegistrationParameters):
+    """Task of the registration stage: frame ``t``'s poses from the starting ones."""
+    return register_frame(templates, surfaces.tree(t), rotations[t], translations[t], params)
 
 
 def _repair(templates: Templates, surfaces: FrameSurfaces, rot: np.ndarray, trans: np.ndarray,

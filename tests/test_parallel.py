@@ -1,0 +1,99 @@
+"""Engines of the per-frame stages: the output does not depend on them.
+
+Threads with any worker count, and a dask.distributed cluster of worker
+processes (`mcubed.parallel.DaskEngine`), must give byte-identical results; a
+lost worker or an unreachable scheduler is a one-line error.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from mcubed.cli import main
+from mcubed.export import motion_arrays
+from mcubed.parallel import EngineError, Threads
+from mcubed.pipeline import Parameters, run
+from mcubed.synth.render import render_sequence
+from mcubed.synth.subjects import SUBJECTS
+from mcubed.volumes import VolumeSequence, open_volumes
+
+
+@pytest.fixture(scope="module")
+def arm():
+    occ, grid, _ = render_sequence(SUBJECTS["robot_arm"](n_frames=16), resolution=64)
+    return occ, grid
+
+
+def _same(a, b) -> None:
+    ma, mb = motion_arrays(a), motion_arrays(b)
+    assert ma.keys() == mb.keys()
+    for key in ma:
+        assert np.array_equal(np.asarray(ma[key]), np.asarray(mb[key])), key
+
+
+def test_thread_count_does_not_change_the_result(arm):
+    volumes = VolumeSequence.from_array(*arm, source="arm")
+    _same(run(volumes, Parameters(workers=1)), run(volumes, Parameters(workers=2)))
+    _same(run(volumes, Parameters(workers=1)), run(volumes, engine=Threads(3)))
+
+
+def _exit_worker(item):
+    os._exit(1)
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=":0", silence_logs=50) as c:
+        yield c
+
+
+@pytest.mark.slow
+def test_dask_cluster_gives_the_local_result(arm, cluster, tmp_path):
+    from mcubed.parallel import DaskEngine
+
+    occ, grid = arm
+    # A folder input: the workers read their frames themselves.
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for t, frame in enumerate(occ):
+        np.save(folder / f"{t:04d}.npy", frame)
+    meta = {"origin": list(map(float, grid.origin)), "voxel_size": float(grid.voxel_size),
+            "fps": float(grid.fps), "up": int(grid.up)}
+    (folder / "grid.json").write_text(json.dumps(meta))
+    volumes = open_volumes(folder)
+    local = run(volumes)
+    with DaskEngine(cluster.scheduler_address) as engine:
+        assert len(engine.client.scheduler_info()["workers"]) == 2
+        _same(local, run(volumes, engine=engine))
+        # In-memory input too (scattered to the workers once).
+        _same(local, run(VolumeSequence.from_array(occ, grid, source="arm"), engine=engine))
+
+
+@pytest.mark.slow
+def test_a_dead_dask_worker_is_an_engine_error(cluster):
+    import dask
+
+    from mcubed.parallel import DaskEngine
+
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+        with DaskEngine(cluster.scheduler_address) as engine:
+            with pytest.raises(EngineError, match="worker died"):
+                list(engine.map(_exit_worker, [0]))
+
+
+def test_bad_dask_address_is_a_one_line_error(tmp_path, capsys):
+    pytest.importorskip("distributed")
+    occ, grid, _ = render_sequence(SUBJECTS["robot_arm"](n_frames=3), resolution=32)
+    path = tmp_path / "v.npz"
+    np.savez(path, occupancy=occ, origin=grid.origin, voxel_size=grid.voxel_size)
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--out", str(out), "--dask", "local:zero"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "bad dask address" in err
+    assert not out.exists()
