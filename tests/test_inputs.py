@@ -146,6 +146,80 @@ def test_bad_volume_files_are_one_line_errors(tmp_path, case):
     assert "\n" not in message and message.startswith(str(target)) and problem[case] in message
 
 
+# --------------------------------------------------------------------------- slice images
+
+
+def _write_slices(folder, occ, stacks=False, meta=None):
+    """Frames as slice images: [x, y, z] -> slice z, row y, column x."""
+    import json
+
+    iio = pytest.importorskip("imageio.v3")
+    folder.mkdir()
+    (folder / "grid.json").write_text(json.dumps(meta or {"origin": [1.0, 2.0, 3.0], "voxel_size": 0.5,
+                                                          "fps": 10}))
+    for t, frame in enumerate(occ):
+        planes = (np.transpose(frame, (2, 1, 0)) != 0).astype(np.uint8) * 255  # [z, y, x]
+        if stacks:
+            iio.imwrite(folder / f"frame{t:03d}.tif", planes)
+        else:
+            (folder / f"{t:04d}").mkdir()
+            for k, plane in enumerate(planes):
+                iio.imwrite(folder / f"{t:04d}" / f"slice{k:03d}.png", plane)
+    return folder
+
+
+@pytest.mark.parametrize("stacks", [False, True], ids=["png-folders", "multipage-tiff"])
+def test_slice_image_folders(tmp_path, stacks):
+    occ = _frames()
+    path = _write_slices(tmp_path / "slices", occ, stacks)
+    assert input_kind(path) == "slices"
+    seq = open_input(path)
+    assert seq.grid.shape == occ.shape[1:] and seq.grid.voxel_size == 0.5 and seq.grid.fps == 10
+    assert seq.grid.origin == (1.0, 2.0, 3.0)
+    assert np.array_equal(_stack(seq), occ != 0)
+
+
+def test_colour_slices_use_their_colour_channels_not_alpha(tmp_path):
+    iio = pytest.importorskip("imageio.v3")
+    occ = _frames(t=2)
+    path = _write_slices(tmp_path / "slices", occ)
+    for f in sorted((path / "0000").iterdir()) + sorted((path / "0001").iterdir()):
+        grey = iio.imread(f)
+        rgba = np.zeros(grey.shape + (4,), np.uint8)
+        rgba[..., 1] = grey  # green subject
+        rgba[..., 3] = 255  # opaque everywhere
+        iio.imwrite(f, rgba)
+    assert np.array_equal(_stack(open_input(path)), occ != 0)
+
+
+@pytest.mark.parametrize("case", ["slice_count", "slice_size", "corrupt", "no_voxel_size", "empty_frame_folder"])
+def test_bad_slice_folders_are_one_line_errors(tmp_path, case):
+    iio = pytest.importorskip("imageio.v3")
+    occ = _frames()
+    meta = {"origin": [0, 0, 0]} if case == "no_voxel_size" else None
+    path = _write_slices(tmp_path / "slices", occ, meta=meta)
+    frame = path / "0001"
+    if case == "slice_count":
+        sorted(frame.iterdir())[-1].unlink()
+    elif case == "slice_size":
+        iio.imwrite(sorted(frame.iterdir())[0], np.zeros((5, 5), np.uint8))
+    elif case == "corrupt":
+        f = sorted(frame.iterdir())[2]
+        f.write_bytes(f.read_bytes()[:40])
+    elif case == "empty_frame_folder":
+        for f in frame.iterdir():
+            f.unlink()
+    with pytest.raises(InputError) as info:
+        seq = open_input(path)
+        for t in range(seq.n_frames):
+            seq.frame(t)
+    problem = {"slice_count": "slices, but the first frame has", "slice_size": "but the first frame's are",
+               "corrupt": "not a readable image", "no_voxel_size": "missing key 'voxel_size'",
+               "empty_frame_folder": "no slice images"}
+    message = str(info.value)
+    assert "\n" not in message and message.startswith(str(path)) and problem[case] in message
+
+
 # --------------------------------------------------------------------------- meshes and points
 
 

@@ -8,6 +8,8 @@ kind               what it is
 ``nrrd``           ``.nrrd``/``.nhdr``, 3-D or 4-D, or a folder of them
 ``nifti``          ``.nii``/``.nii.gz``, 3-D or 4-D, or a folder of them
 ``binvox``         ``.binvox`` (one frame), or a folder of them
+``slices``         a folder with a ``grid.json`` and, per frame, a folder of
+                   slice images or a multi-page TIFF (`mcubed.slice_files`)
 ``mesh``           an ``.npz`` with ``vertices`` [T, V, 3] and ``faces`` [F, 3],
                    or a folder of per-frame ``.obj .ply .off .stl .glb`` meshes
 ``points``         an ``.npz`` with ``points`` [N, 3] and ``point_offsets``
@@ -31,12 +33,13 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from .errors import InputError, reason
+from .slice_files import is_slice_folder, open_slice_folder
 from .volume_files import open_volume_file, open_volume_folder, volume_kind
 from .volumes import DEFAULT_FPS, DEFAULT_UP, Grid, VolumeSequence, open_volumes
 
 __all__ = ["INPUT_KINDS", "MESH_SUFFIXES", "POINT_SUFFIXES", "input_kind", "open_input"]
 
-INPUT_KINDS = ("volumes", "nrrd", "nifti", "binvox", "mesh", "points")
+INPUT_KINDS = ("volumes", "nrrd", "nifti", "binvox", "slices", "mesh", "points")
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl", ".glb", ".gltf")
 POINT_SUFFIXES = (".ply", ".xyz")
 #: Default voxels along the longest extent of a mesh or point-cloud sequence.
@@ -78,7 +81,7 @@ def input_kind(path: str | Path) -> str:
         raise InputError(path, "no such file or folder")
     if path.is_dir():
         if (path / "grid.json").is_file():
-            return "volumes"
+            return "slices" if is_slice_folder(path) else "volumes"
         files = [p for p in sorted(path.iterdir()) if p.is_file()]
         kinds = {volume_kind(p) for p in files} - {None}
         if len(kinds) == 1:
@@ -133,6 +136,8 @@ def open_input(path: str | Path, options: VoxelOptions | None = None) -> VolumeS
     kind = input_kind(path)
     if kind == "volumes":
         return open_volumes(path)
+    if kind == "slices":
+        return open_slice_folder(path)
     if kind in ("nrrd", "nifti", "binvox"):
         if path.is_dir():
             return open_volume_folder(path, kind, options.fps, options.up)

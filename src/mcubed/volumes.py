@@ -334,10 +334,9 @@ def _npz_member_header(path: Path, key: str) -> tuple[tuple[int, ...], np.dtype]
     return tuple(shape), dtype
 
 
-def _open_folder(path: Path) -> VolumeSequence:
-    meta_path = path / "grid.json"
-    if not meta_path.is_file():
-        raise InputError(path, "folder input needs a grid.json beside the .npy frames")
+def read_grid_json(meta_path: Path) -> dict:
+    """The metadata of a folder input's ``grid.json`` (``origin`` and ``voxel_size``
+    checked present; their values are checked by `make_grid`)."""
     try:
         meta = json.loads(meta_path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -347,6 +346,14 @@ def _open_folder(path: Path) -> VolumeSequence:
     for key in ("origin", "voxel_size"):
         if key not in meta:
             raise InputError(meta_path, f"missing key '{key}'")
+    return meta
+
+
+def _open_folder(path: Path) -> VolumeSequence:
+    meta_path = path / "grid.json"
+    if not meta_path.is_file():
+        raise InputError(path, "folder input needs a grid.json beside the .npy frames")
+    meta = read_grid_json(meta_path)
     files = sorted(p for p in path.iterdir() if p.suffix.lower() == ".npy" and p.is_file())
     _check_frame_count(len(files), path)
     shape = None
