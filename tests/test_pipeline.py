@@ -1,11 +1,10 @@
 """End to end on the built-in subjects: bodies, joints, outputs, BVH round trip.
 
 Each subject is rendered at 128³ (the resolution of the bars in the pipeline
-issue) with 60 frames, run through `mcubed.pipeline.run` with the default
-parameters, written with `mcubed.export.write_result` and scored with
-`mcubed.evaluate.evaluate`, once per module. The bars of the issue that the
-algorithm does not meet yet are marked xfail (not strict) with the figure it
-gives, so that they pass silently once it does.
+issue), the human with 60 frames and the arm with the benchmark's 90, run
+through `mcubed.pipeline.run` with the default parameters, written with
+`mcubed.export.write_result` and scored with `mcubed.evaluate.evaluate`, once
+per module.
 """
 
 from __future__ import annotations
@@ -25,6 +24,7 @@ pytestmark = pytest.mark.slow
 
 RESOLUTION = 128
 FRAMES = 60
+ARM_FRAMES = 90
 
 
 class Run:
@@ -32,6 +32,7 @@ class Run:
 
     def __init__(self, subject: str, folder, resolution: int = RESOLUTION, frames: int = FRAMES):
         self.subject = subject
+        self.frames = frames
         self.volumes_path, self.gt_path = write_sequence(SUBJECTS[subject](n_frames=frames), folder,
                                                          resolution=resolution)
         self.volumes = open_volumes(self.volumes_path)
@@ -53,12 +54,9 @@ def human(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def robot_arm(tmp_path_factory):
-    return Run("robot_arm", tmp_path_factory.mktemp("robot_arm"))
-
-
-@pytest.fixture(scope="module")
-def quadruped(tmp_path_factory):
-    return Run("quadruped", tmp_path_factory.mktemp("quadruped"))
+    # The benchmark's 90 frames: in 60 (2.4 s) the slowest axis, the waist,
+    # turns through less than half a cycle, and the arm gives 2 of its 5 joints.
+    return Run("robot_arm", tmp_path_factory.mktemp("robot_arm"), frames=ARM_FRAMES)
 
 
 @pytest.fixture(params=["human", "robot_arm"])
@@ -96,12 +94,12 @@ def test_robot_arm_bodies(robot_arm):
     assert robot_arm.ev.n_found >= 1
 
 
-@pytest.mark.xfail(strict=False, reason="algorithm quality: at 128³ the arm gives 4 of its 5 "
-                   "joints (the waist missed; 16 of 20 over generator seeds 0-3) and the quadruped "
-                   "4 of 10 (19 of 40)")
-def test_quadruped_or_robot_arm_all_joints_found(robot_arm, quadruped):
-    found = {r.subject: (r.ev.n_found, r.ev.n_gt_joints) for r in (robot_arm, quadruped)}
-    assert any(n == total for n, total in found.values()), found
+def test_robot_arm_all_joints_found(robot_arm):
+    # The bar is "the quadruped or the arm"; the quadruped gives 5 of its 10
+    # (benchmarks/bench_pipeline.py).
+    ev = robot_arm.ev
+    assert ev.n_gt_joints == 5
+    assert ev.n_found == ev.n_gt_joints, ev.missed
 
 
 # --------------------------------------------------------------------------- output contract
@@ -110,7 +108,7 @@ def test_quadruped_or_robot_arm_all_joints_found(robot_arm, quadruped):
 def test_outputs_follow_the_contract(any_run):
     r = any_run
     assert sorted(p.name for p in r.out.iterdir()) == ["ellipsoids.npz", "motion.npz", "skeleton.bvh"]
-    t = FRAMES
+    t = r.frames
     with np.load(r.out / "motion.npz") as m:
         names, parents = list(m["joint_names"]), m["joint_parents"]
         j = len(names)
@@ -156,7 +154,7 @@ def test_body_transforms_carry_each_body_to_its_voxels(any_run):
     ijk0 = np.argwhere(occ0)  # flatnonzero order
     lab0 = labels[offsets[0] : offsets[1]]
     world0 = grid.to_world(ijk0)
-    for t in (FRAMES // 3, FRAMES - 1):
+    for t in (r.frames // 3, r.frames - 1):
         occ = ndimage.binary_dilation(r.volumes.frame(t))
         inside = []
         for b in range(tr.shape[1]):

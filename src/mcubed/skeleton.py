@@ -13,9 +13,12 @@ Joint centres (``joints="motion"``, default)
     reference-frame joint ``j`` solves ``(R_p,t − R_c,t) j = t_c,t − t_p,t`` for all
     t in the least-squares sense (the symmetric centre-of-rotation estimate of
     biomechanics), robustly reweighted. Directions the motion does not determine
-    (the axis of a hinge, or everything for bodies that barely move against each
-    other) are taken from the contact centre of the two bodies. The joint is then
-    constant in both bodies, so bone lengths are constant by construction.
+    are taken from the voxels: along a hinge's axis, halfway between the parts
+    that only one of the two bodies' motions explains (`hinge_position`; a part
+    of revolution about the axis, such as a turntable's drum, could belong to
+    either); for bodies that barely move against each other, from their contact
+    centre. The joint is then constant in both bodies, so bone lengths are
+    constant by construction.
 
 Joint centres (``joints="paper"``)
     As in M³, per frame: points are grown along each ellipsoid's axes from its
@@ -150,18 +153,35 @@ def contact_centers(points: np.ndarray, labels: np.ndarray, pairs: list[tuple[in
     return {p: s / n for p, (s, n) in sums.items()}
 
 
-def shared_centers(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,
+@dataclass
+class SharedRegion:
+    """Reference voxels of two adjacent bodies, by whose motion explains them.
+
+    Attributes
+    ----------
+    shared : ndarray [N, 3]
+        Voxels that both bodies' poses carry onto occupied voxels.
+    parent_only, child_only : ndarray [M, 3]
+        The other voxels of each body: those only its own motion explains.
+    """
+
+    shared: np.ndarray
+    parent_only: np.ndarray
+    child_only: np.ndarray
+
+
+def shared_regions(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,
                    frames: dict[int, tuple[np.ndarray, np.ndarray]],
-                   pairs: list[tuple[int, int]], min_fraction: float = 0.95) -> dict:
-    """Centroid of the voxels that either of two bodies' motions explains.
+                   pairs: list[tuple[int, int]], min_fraction: float = 0.95,
+                   max_points: int = 4000) -> dict[tuple[int, int], SharedRegion]:
+    """Split two adjacent bodies' voxels into those either motion explains and
+    those only one does.
 
     A reference voxel of body ``p`` or ``c`` is shared when, carried by the pose
     of ``p`` and by the pose of ``c``, it lands on an occupied voxel in at least
     ``min_fraction`` of ``frames``: a part of revolution about a hinge (a
-    turntable's drum, a wrist's shaft) is such a region. Along a hinge axis the
-    motion does not say where the joint is, and so do not the voxels: every point
-    of the shared region is equally possible, and its centroid is the choice
-    that is off by least in the worst case.
+    turntable's drum, a wrist's shaft) is such a region, and which body it
+    belongs to is not in the data.
 
     Parameters
     ----------
@@ -171,11 +191,15 @@ def shared_centers(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,
     frames : dict
         ``t -> (lo, occupancy crop)`` of the frames to test.
     pairs : list of (int, int)
+        (parent, child) pairs.
+    max_points : int
+        Voxels tested per pair, evenly thinned beyond that (positions and
+        extents need no more).
 
     Returns
     -------
     dict
-        ``(min, max)`` body pair -> centroid [3], for pairs that share voxels.
+        ``(parent, child) -> SharedRegion``.
     """
     out = {}
     if not frames:
@@ -185,6 +209,8 @@ def shared_centers(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,
         idx = np.flatnonzero((labels == p) | (labels == c))
         if not len(idx):
             continue
+        if len(idx) > max_points:
+            idx = idx[np.linspace(0, len(idx) - 1, max_points).round().astype(np.int64)]
         held = np.zeros(len(idx))
         for t, (lo, crop) in frames.items():
             ok = np.ones(len(idx), dtype=bool)
@@ -193,9 +219,40 @@ def shared_centers(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,
                 ok &= lookup(crop, lo, moved, False)
             held += ok
         shared = held >= min_fraction * len(frames)
-        if shared.any():
-            out[tuple(sorted((p, c)))] = x[idx[shared]].mean(axis=0)
+        own = labels[idx]
+        out[(p, c)] = SharedRegion(x[idx[shared]], x[idx[~shared & (own == p)]], x[idx[~shared & (own == c)]])
     return out
+
+
+def hinge_position(region: SharedRegion, axis: np.ndarray, quantile: float = 0.25) -> float | None:
+    """Where along a hinge axis the joint is, as a coordinate along ``axis``.
+
+    Neither the motion nor the voxels say it: along the axis, the parts either
+    body could own (`shared_regions`) lie between the parts only one of them
+    explains. The joint is put halfway across that gap, between the parent's
+    own voxels nearest the child and the child's own voxels nearest the parent.
+    Those ends are the ``quantile`` and ``1 - quantile`` of the projections,
+    inner quartiles by default: voxels of the shared part that narrowly failed
+    the shared test (a few percent of frames off) straggle into the gap, and
+    extreme quantiles would follow them (the arm's waist, 7 voxels off at the
+    5 % quantile). Where the two overlap along the axis (a knee's axis runs
+    across both bodies), the result is the middle of the overlap.
+
+    Returns
+    -------
+    float or None
+        None when either body has no voxel of its own.
+    """
+    if len(region.parent_only) == 0 or len(region.child_only) == 0:
+        return None
+    a = region.parent_only @ axis
+    b = region.child_only @ axis
+    if b.mean() < a.mean():
+        a, b = -a, -b
+        sign = -1.0
+    else:
+        sign = 1.0
+    return sign * 0.5 * (float(np.quantile(a, 1.0 - quantile)) + float(np.quantile(b, quantile)))
 
 
 def solve_joint(
@@ -220,10 +277,18 @@ def solve_joint(
     residual : float
         RMS distance between the joint as carried by either body (voxels).
     """
+    joint, residual, _ = _solve_joint(motion, parent, child, prior, min_ratio, iterations)
+    return joint, residual
+
+
+def _solve_joint(motion: BodyMotion, parent: int, child: int, prior: np.ndarray,
+                 min_ratio: float, iterations: int) -> tuple[np.ndarray, float, np.ndarray]:
+    """`solve_joint`, and the directions [3, k] the motion left to the prior."""
     a = motion.rotations[:, parent] - motion.rotations[:, child]  # [T, 3, 3]
     y = motion.translations[:, child] - motion.translations[:, parent]  # [T, 3]
     w = np.ones(len(a))
     j = prior.astype(float)
+    open_dirs = np.eye(3)
     for _ in range(iterations):
         s = np.einsum("t,tki,tkj->ij", w, a, a)
         rhs = np.einsum("t,tki,tk->i", w, a, y)
@@ -232,6 +297,7 @@ def solve_joint(
         if top <= 1e-9 * max(w.sum(), 1.0):
             break
         good = evals > min_ratio * top
+        open_dirs = evecs[:, ~good]
         # Solve in the eigenbasis: determined directions from the data, the rest
         # from the prior.
         coef = evecs.T @ prior
@@ -241,7 +307,7 @@ def solve_joint(
         scale = max(float(np.median(r)), 1e-3)
         w = 1.0 / np.maximum(r, scale)  # Huber-like: frames far off count less
     r = np.linalg.norm(np.einsum("tij,j->ti", a, j) - y, axis=1)
-    return j, float(np.sqrt(np.mean(r**2)))
+    return j, float(np.sqrt(np.mean(r**2))), open_dirs
 
 
 def build_skeleton(
@@ -266,9 +332,9 @@ def build_skeleton(
     sizes : ndarray [B]
         Voxel count of each body (the largest is the root).
     frames : dict, optional
-        ``t -> (lo, occupancy crop)`` of a few frames. Where given, directions of
-        a joint that the motion leaves open come from the centroid of the region
-        both bodies' motions explain (`shared_centers`) instead of the contact.
+        ``t -> (lo, occupancy crop)`` of a few frames. Where given, a hinge's
+        position along its axis comes from the parts that only one of the two
+        bodies' motions explains (`hinge_position`) instead of the contact.
     """
     n = len(sizes)
     contact = np.zeros((n, n), dtype=np.int64)
@@ -278,8 +344,7 @@ def build_skeleton(
     parents, order = spanning_tree(contact, root)
     pairs = [(int(parents[c]), c) for c in range(n) if parents[c] >= 0]
     centres = contact_centers(reference_points, reference_labels, pairs)
-    if frames:
-        centres.update(shared_centers(reference_points, reference_labels, motion, frames, pairs))
+    regions = shared_regions(reference_points, reference_labels, motion, frames, pairs) if frames else {}
     joints = np.zeros((n, 3))
     residuals = np.zeros(n)
     ref = reference_points.astype(float)
@@ -295,7 +360,13 @@ def build_skeleton(
             # Not touching in the reference frame: halfway between the bodies.
             other = ref[reference_labels == p].mean(axis=0)
             prior = 0.5 * (centroid + other)
-        joints[b], residuals[b] = solve_joint(motion, p, b, np.asarray(prior, float))
+        joints[b], residuals[b], open_dirs = _solve_joint(motion, p, b, np.asarray(prior, float), 0.02, 3)
+        if open_dirs.shape[1] == 1 and (p, b) in regions:
+            # A hinge: its position along the axis from the bodies' own parts.
+            axis = open_dirs[:, 0]
+            along = hinge_position(regions[(p, b)], axis)
+            if along is not None:
+                joints[b] += (along - joints[b] @ axis) * axis
     return Skeleton(parents=parents, order=order, joints=joints, contact=contact,
                     joint_residuals=residuals)
 
