@@ -173,7 +173,7 @@ class SharedRegion:
 def shared_regions(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,
                    frames: dict[int, tuple[np.ndarray, np.ndarray]],
                    pairs: list[tuple[int, int]], min_fraction: float = 0.95,
-                   max_points: int = 4000) -> dict[tuple[int, int], SharedRegion]:
+                   max_points: int = 1500) -> dict[tuple[int, int], SharedRegion]:
     """Split two adjacent bodies' voxels into those either motion explains and
     those only one does.
 
@@ -205,20 +205,33 @@ def shared_regions(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,
     if not frames:
         return out
     x = points.astype(float)
+    chosen, cols = [], []
     for p, c in pairs:
         idx = np.flatnonzero((labels == p) | (labels == c))
-        if not len(idx):
-            continue
         if len(idx) > max_points:
             idx = idx[np.linspace(0, len(idx) - 1, max_points).round().astype(np.int64)]
-        held = np.zeros(len(idx))
-        for t, (lo, crop) in frames.items():
-            ok = np.ones(len(idx), dtype=bool)
-            for b in (p, c):
-                moved = x[idx] @ motion.rotations[t, b].T + motion.translations[t, b]
-                ok &= lookup(crop, lo, moved, False)
-            held += ok
-        shared = held >= min_fraction * len(frames)
+        chosen.append(idx)
+    if not sum(len(i) for i in chosen):
+        return out
+    # All pairs at once, each voxel twice (under the parent's pose, then the
+    # child's): one lookup per frame.
+    rows = np.concatenate(chosen)
+    pose_p = np.concatenate([np.full(len(i), p) for i, (p, _) in zip(chosen, pairs)])
+    pose_c = np.concatenate([np.full(len(i), c) for i, (_, c) in zip(chosen, pairs)])
+    body = np.concatenate([pose_p, pose_c])
+    pts = np.concatenate([x[rows], x[rows]])
+    held = np.zeros(len(rows))
+    for t, (lo, crop) in frames.items():
+        moved = np.einsum("nij,nj->ni", motion.rotations[t][body], pts) + motion.translations[t][body]
+        inside = lookup(crop, lo, moved, False)
+        held += inside[: len(rows)] & inside[len(rows):]
+    shared_all = held >= min_fraction * len(frames)
+    start = 0
+    for idx, (p, c) in zip(chosen, pairs):
+        shared = shared_all[start:start + len(idx)]
+        start += len(idx)
+        if not len(idx):
+            continue
         own = labels[idx]
         out[(p, c)] = SharedRegion(x[idx[shared]], x[idx[~shared & (own == p)]], x[idx[~shared & (own == c)]])
     return out
