@@ -27,7 +27,7 @@ from mcubed.evaluate import evaluate, format_evaluation, mesh_reconstruction
 from mcubed.export import motion_arrays
 from mcubed.pipeline import run
 from mcubed.synth.bvh_body import bvh_model
-from mcubed.synth.mesh import load_mesh_sequence, mesh_sequence_volumes
+from mcubed.mesh_files import load_mesh_sequence, mesh_sequence_volumes
 from mcubed.synth.render import render_sequence
 from mcubed.volumes import VolumeSequence
 

@@ -94,7 +94,7 @@ def test_skips_cleanly_without_the_shared_folder(tmp_path):
 
 @pytest.mark.skipif(not HORSE.is_file(), reason=f"needs {HORSE} (set MCUBED_SHARED_DATA)")
 def test_horse_gallop_gives_a_plausible_skeleton():
-    from mcubed.synth.mesh import load_mesh_sequence, mesh_sequence_volumes
+    from mcubed.mesh_files import load_mesh_sequence, mesh_sequence_volumes
 
     mesh = load_mesh_sequence(HORSE)
     occupancy, grid = mesh_sequence_volumes(mesh.vertices, mesh.faces, resolution=96, fps=mesh.fps, up=1)

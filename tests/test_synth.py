@@ -9,7 +9,7 @@ import pytest
 from scipy import ndimage
 
 from mcubed.groundtruth import GroundTruth
-from mcubed.synth.mesh import load_mesh_sequence, mesh_sequence_volumes
+from mcubed.mesh_files import load_mesh_sequence, mesh_sequence_volumes
 from mcubed.synth.model import ArticulatedModel, Primitive, SyntheticSequence, axis_rotation, rotation_angle
 from mcubed.synth.render import render_sequence, write_sequence
 from mcubed.synth.subjects import SUBJECTS, human, quadruped, robot_arm

@@ -18,7 +18,7 @@ kind               what it is
 
 Meshes and point clouds are voxelised frame by frame, on demand, on one box grid
 around all frames (cubic voxels of ``voxel_size``, by default the longest extent
-over ``resolution``). Meshes are voxelised solid (`mcubed.synth.voxelize`); point
+over ``resolution``). Meshes are voxelised solid (`mcubed.voxelize`); point
 clouds mark the voxels their points fall in and fill the interior they enclose,
 gaps of the sampling (up to twice the points' own spacing) bridged. A ``.ply`` with faces is a mesh, without faces a point cloud.
 """
@@ -151,8 +151,8 @@ def open_input(path: str | Path, options: VoxelOptions | None = None) -> VolumeS
 
 
 def _mesh_sequence(path: Path, options: VoxelOptions) -> VolumeSequence:
-    from .synth.mesh import load_mesh_sequence
-    from .synth.voxelize import mesh_topology, voxelize_mesh
+    from .mesh_files import load_mesh_sequence
+    from .voxelize import mesh_topology, voxelize_mesh
 
     if path.is_dir():
         files = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES)
@@ -346,7 +346,7 @@ def _is_point_cloud(path: Path) -> bool:
 
 
 def _fit_grid(bounds, options: VoxelOptions, fps: float, path: Path) -> Grid:
-    from .synth.voxelize import fit_grid_voxel_size
+    from .voxelize import fit_grid_voxel_size
 
     if not bounds:
         raise InputError(path, "no frames")

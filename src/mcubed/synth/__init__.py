@@ -1,10 +1,11 @@
 """Synthetic studio: articulated subjects, their voxel volumes and ground truth.
 
 `subjects` builds procedural humans, quadrupeds and robot arms from capsules,
-round cones and ellipsoids; `voxelize` turns posed models and triangle meshes
-into solid occupancy grids; `render` writes a sequence as the pipeline's input
-(``volumes.npz``) plus its ground truth (``ground_truth.npz``); `mesh` does the
-same for animated meshes; `bvh_body` dresses a BVH motion in capsules.
+round cones and ellipsoids; `voxelize` turns posed models into solid occupancy
+grids (triangle meshes: `mcubed.voxelize`); `render` writes a sequence as the
+pipeline's input (``volumes.npz``) plus its ground truth (``ground_truth.npz``);
+`bvh_body` dresses a BVH motion in capsules. Animated meshes are read by
+`mcubed.mesh_files`.
 """
 
 from .model import ArticulatedModel, Primitive, SyntheticSequence

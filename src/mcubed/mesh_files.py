@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
-from ..volumes import DEFAULT_FPS, DEFAULT_UP, Grid
+from .errors import InputError
+from .volumes import DEFAULT_FPS, DEFAULT_UP, Grid
 from .voxelize import fit_grid, mesh_topology, voxelize_mesh
 
 __all__ = ["MeshSequence", "load_mesh_sequence", "mesh_sequence_volumes"]
