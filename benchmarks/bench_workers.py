@@ -1,8 +1,10 @@
-"""Throughput of the per-frame stages with 1 and with N worker threads.
+"""Throughput of the per-frame stages with 1 and with N workers.
 
 Runs the pipeline once on the built-in human (to get the bodies, poses and
 reference labels), then times the three per-frame stages on their own, serially
-and with ``--workers`` threads, each the median of ``--repeat`` runs:
+and with ``--workers`` workers (threads, which hand labelling to forked
+processes, or ``--engine processes`` for all three), serial and parallel runs
+alternating, ``--repeat`` rounds:
 
 * surface: reading each frame and taking its weighted voxel sample;
 * registration: the final ICP of every body in every frame;
@@ -10,7 +12,7 @@ and with ``--workers`` threads, each the median of ``--repeat`` runs:
 
 Usage::
 
-    python benchmarks/bench_workers.py [--resolution 128] [--frames 90] [--workers 2] [--repeat 3]
+    python benchmarks/bench_workers.py [--resolution 128] [--frames 90] [--workers 2] [--repeat 7]
 
 The results of the stages do not depend on the number of workers (checked here).
 """
@@ -23,19 +25,16 @@ import time
 import numpy as np
 
 from mcubed import pipeline
-from mcubed.parallel import Threads
+from mcubed.parallel import Processes, Threads
 from mcubed.synth.render import render_sequence
 from mcubed.synth.subjects import SUBJECTS
 from mcubed.volumes import VolumeSequence
 
 
-def _median_seconds(fn, repeat: int) -> tuple[float, object]:
-    times, out = [], None
-    for _ in range(repeat):
-        start = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times)), out
+def _timed(fn) -> tuple[float, object]:
+    start = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - start, out
 
 
 def main(argv=None) -> int:
@@ -44,7 +43,9 @@ def main(argv=None) -> int:
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--frames", type=int, default=90)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=7)
+    ap.add_argument("--engine", choices=("threads", "processes"), default="threads",
+                    help="what runs the per-frame tasks (mcubed.parallel)")
     args = ap.parse_args(argv)
 
     occ, grid, _ = render_sequence(SUBJECTS[args.subject](n_frames=args.frames), resolution=args.resolution)
@@ -67,27 +68,38 @@ def main(argv=None) -> int:
         pipeline.register_sequence, pipeline.label_voxels = real_register, real_label
     working = pipeline.working_volumes(volumes, pipeline.Parameters().max_extent)
     reg_args, reg_kwargs = captured["register"]
+    engine = Processes if args.engine == "processes" else Threads
     lab_args = captured["label"]
 
     stages = {
-        "surface": lambda w: pipeline.sample_sequence(working, pipeline._Timer(), False, Threads(w))[0].points,
-        "registration": lambda w: real_register(*reg_args, **{**reg_kwargs, "engine": Threads(w)})[0].rotations,
-        "labelling": lambda w: real_label(*lab_args[:4], Threads(w))[0],
+        "surface": lambda w: pipeline.sample_sequence(working, pipeline._Timer(), False, engine(w))[0].points,
+        "registration": lambda w: real_register(*reg_args, **{**reg_kwargs, "engine": engine(w)})[0].rotations,
+        "labelling": lambda w: real_label(*lab_args[:4], engine(w))[0],
     }
-    print(f"{args.subject} at {args.resolution}³, {args.frames} frames; ms per frame (median of "
-          f"{args.repeat}), 1 thread against {args.workers}")
-    total_1 = total_n = 0.0
-    for name, stage in stages.items():
-        t1, out1 = _median_seconds(lambda: stage(1), args.repeat)
-        tn, outn = _median_seconds(lambda: stage(args.workers), args.repeat)
-        same = (all(np.array_equal(a, b) for a, b in zip(out1, outn)) if isinstance(out1, list)
-                else np.array_equal(out1, outn))
-        total_1 += t1
-        total_n += tn
-        print(f"  {name:12s} {1000 * t1 / args.frames:6.2f} -> {1000 * tn / args.frames:6.2f}  "
-              f"speed-up {t1 / tn:4.2f}x  identical results: {same}")
-    print(f"  {'all three':12s} {1000 * total_1 / args.frames:6.2f} -> {1000 * total_n / args.frames:6.2f}  "
-          f"speed-up {total_1 / total_n:4.2f}x")
+    print(f"{args.subject} at {args.resolution}³, {args.frames} frames; ms per frame, 1 worker against "
+          f"{args.workers} {args.engine}, runs alternated; medians of {args.repeat}")
+    # Serial and parallel runs alternate, all stages in each round, and the
+    # speed-ups are medians of each round's ratios: this shared machine's speed
+    # drifts between runs more than the stages differ.
+    times = {name: ([], []) for name in stages}
+    same = dict.fromkeys(stages, True)
+    for _ in range(args.repeat):
+        for name, stage in stages.items():
+            t1, out1 = _timed(lambda: stage(1))
+            tn, outn = _timed(lambda: stage(args.workers))
+            times[name][0].append(t1)
+            times[name][1].append(tn)
+            same[name] &= (all(np.array_equal(a, b) for a, b in zip(out1, outn)) if isinstance(out1, list)
+                           else bool(np.array_equal(out1, outn)))
+    ms = 1000.0 / args.frames
+    for name, (one, many) in times.items():
+        ratio = np.median(np.array(one) / np.array(many))
+        print(f"  {name:12s} {ms * np.median(one):6.2f} -> {ms * np.median(many):6.2f}  "
+              f"speed-up {ratio:4.2f}x  identical results: {same[name]}")
+    total_1 = np.sum([t[0] for t in times.values()], axis=0)
+    total_n = np.sum([t[1] for t in times.values()], axis=0)
+    print(f"  {'all three':12s} {ms * np.median(total_1):6.2f} -> {ms * np.median(total_n):6.2f}  "
+          f"speed-up {np.median(total_1 / total_n):4.2f}x")
     return 0
 
 

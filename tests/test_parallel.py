@@ -15,7 +15,7 @@ import pytest
 
 from mcubed.cli import main
 from mcubed.export import motion_arrays
-from mcubed.parallel import EngineError, Threads
+from mcubed.parallel import EngineError, Processes, Threads
 from mcubed.pipeline import Parameters, run
 from mcubed.synth.render import render_sequence
 from mcubed.synth.subjects import SUBJECTS
@@ -43,6 +43,34 @@ def test_thread_count_does_not_change_the_result(arm):
 
 def _exit_worker(item):
     os._exit(1)
+
+
+needs_fork = pytest.mark.skipif(not Processes.available(), reason="needs the fork start method")
+
+
+@needs_fork
+def test_processes_give_the_thread_result(arm):
+    volumes = VolumeSequence.from_array(*arm, source="arm")
+    _same(run(volumes, engine=Threads(2)), run(volumes, engine=Processes(2)))
+
+
+@needs_fork
+def test_processes_pass_shared_objects_and_errors():
+    assert list(Processes(2).map(_scaled, range(5), factor=3)) == [0, 3, 6, 9, 12]
+    with pytest.raises(ValueError, match="item 2"):
+        list(Processes(2).map(_fail_on_two, range(4)))
+    with pytest.raises(EngineError, match="worker process died"):
+        list(Processes(2).map(_exit_worker, range(3)))
+
+
+def _scaled(item, factor):
+    return item * factor
+
+
+def _fail_on_two(item):
+    if item == 2:
+        raise ValueError("item 2")
+    return item
 
 
 @pytest.fixture(scope="module")

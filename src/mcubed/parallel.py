@@ -3,16 +3,21 @@
 The per-frame stages (surface extraction, registration, labelling) spend their
 time in NumPy, SciPy's KD-tree and ndimage, which release the GIL, so a thread
 pool runs them in parallel without copying the frames to other processes
-(`Threads`, the default). `DaskEngine` runs the same tasks on a dask.distributed
-cluster instead. Either way each task is a module-level function of a frame
-index and some shared objects, results come back in frame order, and the output
-does not depend on the engine or the number of workers.
+(`Threads`, the default, which gives the one stage that holds the GIL to
+forked worker processes, `Processes`). `DaskEngine` runs them on a
+dask.distributed cluster. Either way each task is a module-level function of a
+frame index and some shared objects, results come back in frame order, and the
+output does not depend on the engine or the number of workers.
 """
 
 from __future__ import annotations
 
+import multiprocessing
 import os
-from concurrent.futures import ThreadPoolExecutor
+import signal
+from collections import deque
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from functools import partial
 from typing import Any, Callable, Iterable, Iterator, TypeVar
 
@@ -34,29 +39,40 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def map_ordered(fn: Callable[[T], R], items: Iterable[T], workers: int | None = None) -> Iterator[R]:
-    """``map(fn, items)`` on ``workers`` threads (default: all cores), in order.
+def _in_order(submit: Callable[[Any], Any], items: Iterable[Any], window: int) -> Iterator[Any]:
+    """Results of ``submit(item)`` futures in item order, with at most ``window``
+    in flight, so a long sequence never has more than a few frames' results
+    waiting in memory. Futures not yet collected are cancelled on the way out."""
+    pending: deque = deque()
+    try:
+        for item in items:
+            pending.append(submit(item))
+            if len(pending) >= window:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+    finally:
+        for fut in pending:
+            fut.cancel()
 
-    Items are submitted a bounded number at a time, so a long sequence never has
-    more than a few frames' results waiting in memory.
-    """
+
+def map_ordered(fn: Callable[[T], R], items: Iterable[T], workers: int | None = None) -> Iterator[R]:
+    """``map(fn, items)`` on ``workers`` threads (default: all cores), in order."""
     n = default_workers() if workers is None else max(1, int(workers))
     if n == 1:
         yield from map(fn, items)
         return
-    window = 4 * n
     with ThreadPoolExecutor(max_workers=n) as pool:
-        pending = []
-        for item in items:
-            pending.append(pool.submit(fn, item))
-            if len(pending) >= window:
-                yield pending.pop(0).result()
-        for fut in pending:
-            yield fut.result()
+        yield from _in_order(partial(pool.submit, fn), items, 4 * n)
 
 
 class Threads:
-    """Per-frame tasks on a pool of threads in this process.
+    """Per-frame tasks on a pool of threads in this process (the default engine).
+
+    Tasks marked ``gil_bound`` (many small NumPy calls, which hold the GIL
+    between them: labelling) go to forked processes instead where the platform
+    has them (`Processes`): with 2 workers, labelling runs 1.65× faster than
+    serially that way against 1.23× on threads (benchmarks/bench_workers.py).
 
     Parameters
     ----------
@@ -69,9 +85,93 @@ class Threads:
     def __init__(self, workers: int | None = None):
         self.workers = workers
 
-    def map(self, fn: Callable[..., R], items: Iterable[Any], **shared: Any) -> Iterator[R]:
+    def map(self, fn: Callable[..., R], items: Iterable[Any], gil_bound: bool = False,
+            **shared: Any) -> Iterator[R]:
         """``fn(item, **shared)`` for each item, in order."""
+        if gil_bound and Processes.available():
+            return Processes(self.workers).map(fn, items, **shared)
         return map_ordered(partial(fn, **shared), items, self.workers)
+
+    def close(self) -> None:
+        pass
+
+
+#: Shared objects of the `Processes.map` running now, inherited by its forked workers.
+_FORK_SHARED: dict[str, Any] = {}
+
+
+def _call_with_shared(fn: Callable[..., R], batch: list) -> list:
+    return [fn(item, **_FORK_SHARED) for item in batch]
+
+
+def _batches(items: Iterable[Any], size: int) -> Iterator[list]:
+    batch = []
+    for item in items:
+        batch.append(item)
+        if len(batch) == size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+def _quiet_worker() -> None:
+    # Interrupts are the parent's to handle (it stops the pool and says so);
+    # a worker would only print a traceback.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+class Processes:
+    """Per-frame tasks on forked worker processes.
+
+    Stages whose NumPy work is many small calls (labelling) hold the GIL too
+    long for threads to scale; processes do not share it. The workers are
+    forked when a stage starts, so they inherit its shared objects (the volume
+    sequence, the templates) without copying or pickling them; only frame
+    indices go out and per-frame results come back. Needs the ``fork`` start
+    method (Linux, macOS); elsewhere `Threads` is used.
+
+    Parameters
+    ----------
+    workers : int, optional
+        Processes (default: all cores).
+    """
+
+    name = "processes"
+    #: Frames per task.
+    batch = 4
+
+    def __init__(self, workers: int | None = None):
+        self.workers = workers
+
+    @staticmethod
+    def available() -> bool:
+        return "fork" in multiprocessing.get_all_start_methods()
+
+    def map(self, fn: Callable[..., R], items: Iterable[Any], gil_bound: bool = False,
+            **shared: Any) -> Iterator[R]:
+        """``fn(item, **shared)`` for each item, in order."""
+        n = default_workers() if self.workers is None else max(1, int(self.workers))
+        if n == 1 or not self.available():
+            yield from map_ordered(partial(fn, **shared), items, n)
+            return
+        global _FORK_SHARED
+        if _FORK_SHARED:
+            raise RuntimeError("Processes.map does not nest")
+        _FORK_SHARED = shared
+        try:
+            with ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("fork"),
+                                     initializer=_quiet_worker) as pool:
+                # A few frames per task: each round trip to a worker costs more
+                # than a small frame's work.
+                for results in _in_order(partial(pool.submit, _call_with_shared, fn),
+                                         _batches(items, self.batch), 4 * n):
+                    yield from results
+        except BrokenProcessPool:
+            raise EngineError(f"a worker process died running {fn.__name__}") from None
+        finally:
+            _FORK_SHARED = {}
 
     def close(self) -> None:
         pass
@@ -118,26 +218,20 @@ class DaskEngine:
             self.close()
             raise EngineError(f"cannot reach the dask scheduler at {address}: {exc}") from None
 
-    def map(self, fn: Callable[..., R], items: Iterable[Any], **shared: Any) -> Iterator[R]:
+    def map(self, fn: Callable[..., R], items: Iterable[Any], gil_bound: bool = False,
+            **shared: Any) -> Iterator[R]:
         """``fn(item, **shared)`` for each item on the cluster, in order, with a
-        bounded number of tasks in flight."""
+        bounded number of tasks in flight (``gil_bound`` makes no difference
+        there: every worker is a process)."""
         from distributed import KilledWorker
 
         futures = {k: self.client.scatter(v, broadcast=True) for k, v in shared.items()}
         window = 4 * max(1, len(self.client.scheduler_info().get("workers", {})))
-        pending = []
         try:
-            for item in items:
-                pending.append(self.client.submit(fn, item, pure=False, **futures))
-                if len(pending) >= window:
-                    yield pending.pop(0).result()
-            while pending:
-                yield pending.pop(0).result()
+            yield from _in_order(partial(self.client.submit, fn, pure=False, **futures), items, window)
         except KilledWorker as exc:
             raise EngineError(f"a dask worker died running {getattr(fn, '__name__', 'a task')}: {exc}") from None
         finally:
-            for fut in pending:
-                fut.cancel()
             for fut in futures.values():
                 fut.release()
 

@@ -673,7 +673,7 @@ def label_voxels(volumes: WorkingVolumes, reference: ReferenceLabels, motion: Bo
     """Body of every occupied voxel of the input (at its own resolution), frames
     concatenated in flatnonzero order, and the offsets of the frames."""
     frames = range(volumes.n_frames)
-    done = engine.map(_label_frame, frames, source=volumes.source, factor=volumes.factor,
+    done = engine.map(_label_frame, frames, gil_bound=True, source=volumes.source, factor=volumes.factor,
                       reference=reference, motion=motion)
     parts = list(progress(done, "labelling", show, len(frames)))
     offsets = np.zeros(len(parts) + 1, dtype=np.int64)
