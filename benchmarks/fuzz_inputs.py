@@ -1,7 +1,8 @@
 """Fuzz the input readers: damaged files of every kind must give a clean error.
 
 Writes one small valid file of each input kind (contract .npz, NRRD, NIfTI,
-binvox, mesh .npz, OBJ and PLY mesh frames, point-cloud .npz), then tries many
+binvox, PNG slice folders, multi-page TIFFs, mesh .npz, OBJ and PLY mesh frames,
+point-cloud .npz), then tries many
 damaged copies (truncated, bytes overwritten, bytes inserted), each opened with
 `mcubed.inputs.open_input` and every frame read. Each attempt ends in one of:
 
@@ -33,7 +34,8 @@ import numpy as np
 from mcubed.errors import InputError
 from mcubed.inputs import VoxelOptions, open_input
 
-KINDS = ("volumes.npz", "a.nrrd", "a.nii", "a.binvox", "mesh.npz", "obj", "ply", "points.npz")
+KINDS = ("volumes.npz", "a.nrrd", "a.nii", "a.binvox", "slices.png", "stack.tif", "mesh.npz", "obj", "ply",
+         "points.npz")
 
 
 def write_valid(kind: str, folder: Path) -> Path:
@@ -67,6 +69,23 @@ def write_valid(kind: str, folder: Path) -> Path:
                     runs += [int(value), 1]
             (path / f"{t}.binvox").write_bytes(b"#binvox 1\ndim 6 6 6\ntranslate 0 0 0\nscale 6\ndata\n"
                                                + bytes(runs))
+    elif kind in ("slices.png", "stack.tif"):
+        import json
+
+        import imageio.v3 as iio
+        import tifffile
+
+        path = folder / "slices"
+        path.mkdir()
+        (path / "grid.json").write_text(json.dumps({"origin": [0, 0, 0], "voxel_size": 1.0}))
+        for t in range(2):
+            planes = np.transpose(occ[t], (2, 1, 0)) * 255  # [z, y, x]
+            if kind == "stack.tif":
+                tifffile.imwrite(path / f"{t}.tif", planes)
+                continue
+            (path / f"{t}").mkdir()
+            for k, plane in enumerate(planes):
+                iio.imwrite(path / f"{t}" / f"{k}.png", plane)
     elif kind == "mesh.npz":
         path = folder / "m.npz"
         box = trimesh.creation.box()
@@ -144,7 +163,7 @@ def fuzz(cases: int, seed: int, timeout: float, verbose: bool = False) -> Counte
             case = tmp / f"case{i}"
             case.mkdir()
             path = write_valid(kind, case)
-            files = sorted(p for p in ([path] if path.is_file() else path.iterdir()))
+            files = sorted(p for p in ([path] if path.is_file() else path.rglob("*")) if p.is_file())
             target = files[int(rng.integers(len(files)))]
             target.write_bytes(damage(target.read_bytes(), rng))
             outcome, detail = attempt(path, timeout)

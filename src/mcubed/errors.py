@@ -7,6 +7,8 @@ Anything else is a bug and is reported as an internal error.
 
 from __future__ import annotations
 
+import logging
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -40,3 +42,16 @@ def reason(exc: BaseException) -> str:
 
 class ParameterError(McubedError):
     """An option value outside what the pipeline accepts."""
+
+
+@contextmanager
+def quiet_logger(name: str):
+    """Silence a library's logger for a while: readers log what they repair or
+    reject in a damaged file, and mcubed reports the problem in its own one line."""
+    logger = logging.getLogger(name)
+    level = logger.level
+    logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError, reason
+from .errors import InputError, quiet_logger, reason
 from .volumes import MAX_VOXELS_PER_FRAME, VolumeSequence, make_grid, read_grid_json
 
 __all__ = ["IMAGE_SUFFIXES", "STACK_SUFFIXES", "is_slice_folder", "open_slice_folder"]
@@ -113,7 +113,7 @@ def open_slice_folder(path: str | Path) -> VolumeSequence:
     def shape_of(frame: Path) -> tuple[int, int, int]:
         if stacks:
             try:
-                with tifffile.TiffFile(frame) as tif:
+                with quiet_logger("tifffile"), tifffile.TiffFile(frame) as tif:
                     dims = tuple(tif.series[0].shape)
             except Exception as exc:
                 raise InputError(frame, f"not a readable TIFF ({reason(exc)})") from None
@@ -144,7 +144,8 @@ def open_slice_folder(path: str | Path) -> VolumeSequence:
         frame = frames[t]
         if stacks:
             try:
-                image = np.asarray(tifffile.imread(frame))
+                with quiet_logger("tifffile"):
+                    image = np.asarray(tifffile.imread(frame))
             except Exception as exc:
                 raise InputError(frame, f"not a readable TIFF ({reason(exc)})") from None
             if image.ndim == 2 or (image.ndim == 3 and image.shape[-1] in (3, 4) and shape[2] == 1):

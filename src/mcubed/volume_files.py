@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError, reason
+from .errors import InputError, quiet_logger, reason
 from .volumes import MAX_VOXELS_PER_FRAME, Grid, VolumeSequence, make_grid
 
 __all__ = ["VOLUME_SUFFIXES", "open_volume_file", "open_volume_folder", "volume_kind"]
@@ -186,16 +186,8 @@ def _read_nrrd(path: Path):
 
 
 def _read_nifti(path: Path):
-    import logging
-
-    # nibabel logs what it repairs in a damaged header; mcubed's messages are its own.
-    logger = logging.getLogger("nibabel")
-    level = logger.level
-    logger.setLevel(logging.CRITICAL)
-    try:
+    with quiet_logger("nibabel"):
         return _read_nifti_quietly(path)
-    finally:
-        logger.setLevel(level)
 
 
 def _read_nifti_quietly(path: Path):
