@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from mcubed.bvh import read_bvh
-from mcubed.evaluate import evaluate, format_evaluation, mesh_reconstruction
+from mcubed.evaluate import correspondence_bodies, evaluate, format_evaluation, mesh_reconstruction
 from mcubed.export import motion_arrays
 from mcubed.pipeline import run
 from mcubed.synth.bvh_body import bvh_model
@@ -62,6 +62,13 @@ def horse(data: Path, resolution: int) -> None:
                               result.voxel_labels[: result.voxel_label_offsets[1]], grid)
     print(f"  mesh vertices moved by the bodies: RMS {rec.bodies:.1f} ‰ of the bounding-box diagonal "
           f"({rec.n_bodies} bodies), one rigid motion of the whole mesh: {rec.rigid:.1f} ‰")
+    cmp = correspondence_bodies(mesh.vertices, result.body_transforms, np.argwhere(occ[0]),
+                                result.voxel_labels[: result.voxel_label_offsets[1]], grid)
+    print(f"  with the vertex correspondence: identification on vertex paths gives "
+          f"{cmp['correspondence_bodies']} bodies, {cmp['correspondence_error']:.1f} ‰ with their best "
+          f"rigid motions, {cmp['correspondence_error_same_count']:.1f} ‰ grouped into "
+          f"{cmp['recovered_bodies']}; the {cmp['recovered_bodies']} recovered bodies with their best "
+          f"rigid motions: {cmp['recovered_segmentation_error']:.1f} ‰")
 
 
 def cmu(data: Path, voxel_size: float) -> None:

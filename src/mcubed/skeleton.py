@@ -205,7 +205,7 @@ def shared_regions(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,
     if not frames:
         return out
     x = points.astype(float)
-    chosen, cols = [], []
+    chosen = []
     for p, c in pairs:
         idx = np.flatnonzero((labels == p) | (labels == c))
         if len(idx) > max_points:
