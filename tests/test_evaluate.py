@@ -319,3 +319,33 @@ def test_mesh_reconstruction_against_one_rigid_motion():
     assert rec.n_bodies == 2
     assert rec.bodies == pytest.approx(0.0, abs=1e-9)
     assert rec.rigid > 10.0  # one rigid motion cannot follow both halves
+
+
+def test_correspondence_bodies_find_the_rigid_parts_of_vertex_paths():
+    from mcubed.evaluate import correspondence_bodies
+    from mcubed.volumes import make_grid
+
+    # The two halves of test_mesh_reconstruction_against_one_rigid_motion, with
+    # more frames, and recovered labels that give a slab of the turning half to
+    # the still one.
+    grid = make_grid((20, 10, 10), (-10.0, -5.0, -5.0), 1.0)
+    occupied = np.argwhere(np.ones(grid.shape, bool))
+    rng = np.random.default_rng(3)
+    v0 = rng.uniform([-9.5, -4.5, -4.5], [9.5, 4.5, 4.5], size=(600, 3))
+    right = v0[:, 0] >= -0.5
+    frames = 12
+    vertices = np.repeat(v0[None], frames, axis=0)
+    for t in range(frames):
+        a = np.radians(40.0 * np.sin(0.5 * t))
+        r = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        vertices[t, right] = v0[right] @ r.T
+    transforms = np.tile(np.eye(4), (frames, 2, 1, 1))
+    exact = correspondence_bodies(vertices, transforms, occupied, (occupied[:, 0] >= 10).astype(int), grid)
+    assert exact["correspondence_bodies"] == 2
+    assert exact["correspondence_error"] == pytest.approx(0.0, abs=1e-6)
+    assert exact["correspondence_error_same_count"] == pytest.approx(0.0, abs=1e-6)
+    assert exact["recovered_bodies"] == 2
+    assert exact["recovered_segmentation_error"] == pytest.approx(0.0, abs=1e-6)
+    shifted = correspondence_bodies(vertices, transforms, occupied, (occupied[:, 0] >= 13).astype(int), grid)
+    assert shifted["recovered_segmentation_error"] > 1.0  # wrong parts cannot be made rigid
+    assert shifted["correspondence_error"] == pytest.approx(0.0, abs=1e-6)
