@@ -97,3 +97,21 @@ def test_tracking_follows_a_small_rigid_motion(blobs, step, turn):
     expected = (ell0.centers - CENTRE) @ rot.T + CENTRE + np.array(step)
     err = np.linalg.norm(ell1.centers - expected, axis=1)
     assert np.all(err[big] < 1.5), (err[big], ell0.counts[big])
+
+
+@given(shape=st.tuples(st.integers(1, 9), st.integers(1, 9), st.integers(1, 9)),
+       density=st.floats(0.0, 1.0), seed=st.integers(0, 2**16))
+def test_occupied_and_surface_voxels(shape, density, seed):
+    from scipy import ndimage
+
+    from mcubed.surface import frame_voxels, occupied_voxels
+
+    vol = np.random.default_rng(seed).random(shape) < density
+    fv = frame_voxels(vol)
+    assert np.array_equal(fv.occupied, np.argwhere(vol))  # flatnonzero order
+    assert np.array_equal(occupied_voxels(vol), np.argwhere(vol))
+    if not vol.any():
+        return
+    interior = ndimage.binary_erosion(np.pad(vol, 1))[1:-1, 1:-1, 1:-1]
+    ijk = fv.occupied.astype(int)
+    assert np.array_equal(fv.surface, ~interior[ijk[:, 0], ijk[:, 1], ijk[:, 2]])

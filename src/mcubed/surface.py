@@ -145,14 +145,37 @@ def _bounds(volume: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     return lo, hi
 
 
+def _interior(padded: np.ndarray) -> np.ndarray:
+    """Voxels of ``padded[1:-1, 1:-1, 1:-1]`` whose six face neighbours are all
+    occupied: `scipy.ndimage.binary_erosion` with its default cross, written as
+    slices (four times faster here, and NumPy's logical ops release the GIL, so
+    frames erode in parallel on threads)."""
+    c = padded[1:-1, 1:-1, 1:-1]
+    return (c & padded[:-2, 1:-1, 1:-1] & padded[2:, 1:-1, 1:-1] & padded[1:-1, :-2, 1:-1]
+            & padded[1:-1, 2:, 1:-1] & padded[1:-1, 1:-1, :-2] & padded[1:-1, 1:-1, 2:])
+
+
+def _nonzero(crop: np.ndarray, lo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flat indices into ``crop`` of its occupied voxels, and their indices [M, 3]
+    (int16) in the volume whose voxel ``lo`` is the crop's first, in C order.
+
+    `numpy.nonzero` of a 3-D array is several times slower than the flat search
+    and the unravelling done here by integer division (and holds the GIL)."""
+    flat = np.flatnonzero(crop)
+    ijk = np.empty((flat.size, 3), np.int16)
+    rest, ijk[:, 2] = np.divmod(flat, crop.shape[2])
+    ijk[:, 0], ijk[:, 1] = np.divmod(rest, crop.shape[1])
+    ijk += lo.astype(np.int16)
+    return flat, ijk
+
+
 def occupied_voxels(volume: np.ndarray) -> np.ndarray:
     """Indices [M, 3] (int16) of the occupied voxels, in `numpy.flatnonzero` order."""
     b = _bounds(volume)
     if b is None:
         return np.zeros((0, 3), np.int16)
     lo, hi = b
-    idx = np.nonzero(volume[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]])
-    return np.stack(idx, axis=1).astype(np.int16) + lo.astype(np.int16)
+    return _nonzero(volume[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]], lo)[1]
 
 
 def frame_voxels(volume: np.ndarray) -> FrameVoxels:
@@ -167,9 +190,7 @@ def frame_voxels(volume: np.ndarray) -> FrameVoxels:
     lo, hi = b
     crop = volume[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
     # Pad so that voxels on the crop's border see the empty outside.
-    padded = np.pad(crop, 1)
-    interior = ndimage.binary_erosion(padded)[1:-1, 1:-1, 1:-1]
-    idx = np.nonzero(crop)
-    surface = ~interior[idx]
-    occupied = np.stack(idx, axis=1).astype(np.int16) + lo.astype(np.int16)
+    interior = _interior(np.pad(crop, 1))
+    flat, occupied = _nonzero(crop, lo)
+    surface = ~interior.ravel()[flat]
     return FrameVoxels(lo=lo, crop=crop, occupied=occupied, surface=surface)
