@@ -233,6 +233,9 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument("--no-refine", action="store_true",
                        help="skip the search for bodies identification missed")
     skel = run.add_argument_group("step 4: skeleton")
+    skel.add_argument("--no-tracking", action="store_true",
+                      help="do not track bodies that move over twice their thickness per frame "
+                           "down the skeleton (mcubed.tracking)")
     skel.add_argument("--joints", choices=("motion", "paper"),
                       help="'motion' (default): joints fixed in both bodies, from their motion; "
                            "'paper': per-frame joints by axis growing")
@@ -366,6 +369,8 @@ def parameters_from_args(args: argparse.Namespace):
         top["workers"] = args.workers
     if args.no_refine:
         top["refine"] = replace(p.refine, enabled=False)
+    if args.no_tracking:
+        top["tracking"] = replace(p.tracking, enabled=False)
     p = replace(p, fit=replace(p.fit, **fit), match=replace(p.match, **match),
                 identify=replace(p.identify, **ident), **top)
     p.validate()

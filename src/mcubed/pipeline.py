@@ -32,18 +32,47 @@ from .bodies import BodyMotion, body_motion
 from .ellipsoid import EllipsoidSet
 from .errors import InputError, ParameterError
 from .fitting import FitParameters, Thresholds, adjacency, merge_stage, split_stage
-from .identification import GROUPINGS, IDENTIFICATION_CURVES, IdentifyParameters, identify_bodies
-from .matching import MATCHING_METHODS, MatchParameters, Paths, match_frame_paper, predict, track_frame
-from .labelling import ReferenceLabels, label_frame, nearest_labels, refine_reference_labels
+from .identification import (
+    GROUPINGS,
+    IDENTIFICATION_CURVES,
+    IdentifyParameters,
+    identify_bodies,
+)
+from .labelling import (
+    ReferenceLabels,
+    label_frame,
+    nearest_labels,
+    refine_reference_labels,
+)
+from .matching import (
+    MATCHING_METHODS,
+    MatchParameters,
+    Paths,
+    match_frame_paper,
+    predict,
+    track_frame,
+)
 from .parallel import DaskEngine, Threads
 
 Engine = Threads | DaskEngine
 from .progress import progress
 from .refinement import RefineParameters, merge_and_prune, refine_bodies
-from .registration import FrameSurfaces, RegistrationParameters, Templates, register_sequence
-from .skeleton import JOINT_METHODS, Skeleton, build_skeleton, forward_joint_positions, paper_joints
+from .registration import (
+    FrameSurfaces,
+    RegistrationParameters,
+    Templates,
+    register_sequence,
+)
 from .resolution import WorkingVolumes, working_volumes
+from .skeleton import (
+    JOINT_METHODS,
+    Skeleton,
+    build_skeleton,
+    forward_joint_positions,
+    paper_joints,
+)
 from .surface import frame_voxels, occupied_voxels
+from .tracking import TrackingParameters, track_fast_bodies
 from .volumes import Grid, VolumeSequence
 
 
@@ -59,6 +88,8 @@ class Parameters:
     registration : RegistrationParameters
     refine : RefineParameters
         The search for bodies identification missed (`mcubed.refinement`).
+    tracking : TrackingParameters
+        Fast bodies tracked down the skeleton (`mcubed.tracking`).
     joints : str
         ``"motion"`` (default) or ``"paper"`` (see `mcubed.skeleton`).
     iterative : bool
@@ -84,6 +115,7 @@ class Parameters:
     identify: IdentifyParameters = field(default_factory=IdentifyParameters)
     registration: RegistrationParameters = field(default_factory=RegistrationParameters)
     refine: RefineParameters = field(default_factory=RefineParameters)
+    tracking: TrackingParameters = field(default_factory=TrackingParameters)
     joints: str = "motion"
     iterative: bool = True
     max_depth: int = 4
@@ -567,15 +599,26 @@ def run(
 
     sizes = np.bincount(ref_labels, minlength=n_bodies)
     contact_frames = [0] + probe[:: max(1, len(probe) // 8)]
-    skeleton = build_skeleton(
-        motion,
-        [samples.points[t] for t in contact_frames],
-        [label_frame(samples.points[t], reference, motion, t) for t in contact_frames],
-        ref_occupied,
-        ref_labels,
-        sizes,
-        frames=crops,
-    )
+
+    def skeleton_of(motion: BodyMotion) -> Skeleton:
+        return build_skeleton(
+            motion,
+            [samples.points[t] for t in contact_frames],
+            [label_frame(samples.points[t], reference, motion, t) for t in contact_frames],
+            ref_occupied,
+            ref_labels,
+            sizes,
+            frames=crops,
+        )
+
+    skeleton = skeleton_of(motion)
+    # Bodies too fast for frame-by-frame registration are tracked down the
+    # skeleton, and the joints solved again from their new motion.
+    tracked = track_fast_bodies(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg,
+                                params.tracking)
+    if tracked is not motion:
+        motion = tracked
+        skeleton = skeleton_of(motion)
     # Renumber bodies in tree order: root first, parents before children.
     order = np.array(skeleton.order)
     rank = np.empty(n_bodies, dtype=np.intp)

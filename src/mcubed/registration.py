@@ -182,6 +182,8 @@ def register_frame(
     rotations: np.ndarray,
     translations: np.ndarray,
     params: RegistrationParameters,
+    anchors: tuple[np.ndarray, np.ndarray] | None = None,
+    anchor_weight: float = 0.2,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Refine all bodies' poses in one frame by point-to-plane ICP.
 
@@ -196,6 +198,11 @@ def register_frame(
     rotations, translations : ndarray [B, 3, 3], [B, 3]
         Starting poses.
     params : RegistrationParameters
+    anchors : (ndarray [B, 3], ndarray [B, 3]), optional
+        A reference-frame point of each body (its joint) and where it should land
+        (the joint as the parent carries it).
+    anchor_weight : float
+        Weight of the anchor as a fraction of the body's kept surface points.
 
     Returns
     -------
@@ -241,6 +248,8 @@ def register_frame(
         aw = a * w[..., None]
         ata = aw.transpose(0, 2, 1) @ a
         atb = np.einsum("bmi,bm->bi", aw, r)
+        if anchors is not None:
+            _add_anchor(ata, atb, anchors, rot, trans, centre, anchor_weight * wsum)
         scale = np.trace(ata, axis1=1, axis2=2) / 6.0
         ata += (params.damping * np.maximum(scale, 1e-9))[:, None, None] * np.eye(6)
         good = present & (wsum >= 6)
@@ -252,6 +261,33 @@ def register_frame(
         trans = np.einsum("bij,bj->bi", rw, trans - centre) + centre + delta[:, 3:]
         residual = np.sqrt(np.einsum("bm,bm->b", w, r**2) / np.maximum(wsum, 1e-9))
     return rot, trans, residual
+
+
+def _add_anchor(ata: np.ndarray, atb: np.ndarray, anchors, rot: np.ndarray, trans: np.ndarray,
+                centre: np.ndarray, weight: np.ndarray) -> None:
+    """Add the point-to-point rows of each body's anchor to its 6×6 system (in place)."""
+    points, targets = anchors
+    x = np.einsum("bij,bj->bi", rot, points) + trans
+    d = x - centre
+    r = targets - x  # [B, 3]
+    a = np.zeros(d.shape[:1] + (3, 6))  # one row per axis e: (d × e, e)
+    a[:, 0, 1], a[:, 0, 2] = d[:, 2], -d[:, 1]
+    a[:, 1, 0], a[:, 1, 2] = -d[:, 2], d[:, 0]
+    a[:, 2, 0], a[:, 2, 1] = d[:, 1], -d[:, 0]
+    a[:, :, 3:] = np.eye(3)
+    ata += weight[:, None, None] * np.einsum("bei,bej->bij", a, a)
+    atb += weight[:, None] * np.einsum("bei,be->bi", a, r)
+
+
+def outlier_fraction(templates: Templates, tree: cKDTree, rot: np.ndarray, trans: np.ndarray,
+                     tol: float) -> np.ndarray:
+    """Fraction of each body's template points farther than ``tol`` from the frame's
+    surface under the poses (a fit score that trimming cannot hide)."""
+    p, _, valid = templates.padded()
+    x = p @ rot.transpose(0, 2, 1) + trans[:, None, :]
+    far = np.zeros(valid.shape)
+    far[valid] = tree.query(x[valid], k=1)[0] > tol
+    return far.sum(axis=1) / np.maximum(valid.sum(axis=1), 1)
 
 
 def register_sequence(
