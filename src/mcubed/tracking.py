@@ -14,7 +14,8 @@ anchored to the parent's, from several starts: its own registered pose, the
 previous frame's pose relative to its parent, that relative pose turned by
 ``turn`` degrees either way about each axis, and the relative pose's constant-
 velocity prediction. The start whose result leaves the fewest template points
-off the frame's surface wins.
+off the frame's surface wins; the turned starts are only tried for bodies that
+the first three leave more than ``accept`` off the surface.
 
 A body is fast when its centre moves, in a tenth of the frames or more, by more
 than ``fast_step`` times its thickness (twice the middle standard deviation of
@@ -58,6 +59,10 @@ class TrackingParameters:
         Weight of the joint anchor, as a fraction of the body's surface points.
     iterations : int
         ICP iterations from each start.
+    accept : float
+        A body whose best fit from its own, the previous relative and the
+        predicted pose leaves at most this fraction of its template off the
+        surface is not searched further (the turned starts).
     """
 
     enabled: bool = True
@@ -65,6 +70,7 @@ class TrackingParameters:
     turn: float = 25.0
     anchor_weight: float = 0.2
     iterations: int = 4
+    accept: float = 0.05
 
 
 def fast_bodies(templates: Templates, motion: BodyMotion, params: TrackingParameters) -> np.ndarray:
@@ -82,6 +88,24 @@ def fast_bodies(templates: Templates, motion: BodyMotion, params: TrackingParame
         step = np.linalg.norm(np.diff(centre, axis=0), axis=1)
         fast[b] = np.quantile(step, 0.9) > params.fast_step * thickness
     return fast
+
+
+def _best_start(templates: Templates, tree, starts: list[np.ndarray], joints: np.ndarray, targets: np.ndarray,
+                icp: RegistrationParameters, params: "TrackingParameters", tol: float):
+    """Anchored ICP from each start rotation; per body, the result that leaves the
+    fewest template points off the surface (rotations, translations, scores)."""
+    best_r = best_t = best = None
+    for r0 in starts:
+        t0 = targets - np.einsum("bij,bj->bi", r0, joints)
+        r, tr, _ = register_frame(templates, tree, r0, t0, icp, anchors=(joints, targets),
+                                  anchor_weight=params.anchor_weight)
+        score = outlier_fraction(templates, tree, r, tr, tol)
+        if best is None:
+            best_r, best_t, best = r, tr, score
+            continue
+        better = score < best
+        best_r[better], best_t[better], best[better] = r[better], tr[better], score[better]
+    return best_r, best_t, best
 
 
 def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotion,
@@ -114,8 +138,8 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
     depth = np.zeros(len(parents), int)
     for _ in range(len(parents)):  # depth by relaxation (the tree is small)
         depth = np.where(parents >= 0, depth[np.maximum(parents, 0)] + 1, 0)
-    turns = [np.eye(3)] + [rodrigues(np.radians(params.turn) * sign * np.eye(3)[axis])
-                           for axis in range(3) for sign in (1.0, -1.0)]
+    turns = [rodrigues(np.radians(params.turn) * sign * np.eye(3)[axis])
+             for axis in range(3) for sign in (1.0, -1.0)]
     icp = replace(reg, iterations=params.iterations)
     t_count = rot.shape[0]
     order = [t for t in range(reference + 1, t_count)] + [t for t in range(reference - 1, -1, -1)]
@@ -135,21 +159,20 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
             target = np.einsum("bij,bj->bi", rot[t, par], j) + trans[t, par]
             rel_prev = np.einsum("bji,bjk->bik", rot[prev, par], rot[prev, ids])  # R_p^T R_c
             base = np.einsum("bij,bjk->bik", rot[t, par], rel_prev)
-            starts = [rot[t, ids]] + [base @ q for q in turns]
+            starts = [rot[t, ids], base]
             if 0 <= before < t_count and before != prev:
                 rel_before = np.einsum("bji,bjk->bik", rot[before, par], rot[before, ids])
                 step = np.einsum("bij,bkj->bik", rel_prev, rel_before)
                 starts.append(np.einsum("bij,bjk,bkl->bil", rot[t, par], step, rel_prev))
-            best_r, best_t, best = None, None, None
-            for r0 in starts:
-                t0 = target - np.einsum("bij,bj->bi", r0, j)
-                r, tr, _ = register_frame(sub, tree, r0, t0, icp, anchors=(j, target),
-                                          anchor_weight=params.anchor_weight)
-                score = outlier_fraction(sub, tree, r, tr, reg.min_trim_voxels)
-                if best is None:
-                    best_r, best_t, best = r, tr, score
-                    continue
-                better = score < best
-                best_r[better], best_t[better], best[better] = r[better], tr[better], score[better]
+            best_r, best_t, best = _best_start(sub, tree, starts, j, target, icp, params, reg.min_trim_voxels)
+            # Bodies that none of those fits: search around the previous relative pose.
+            lost = np.flatnonzero(best > params.accept)
+            if lost.size:
+                sub_l = sub.take(lost)
+                r, tr, score = _best_start(sub_l, tree, [base[lost] @ q for q in turns], j[lost], target[lost],
+                                           icp, params, reg.min_trim_voxels)
+                better = score < best[lost]
+                pick = lost[better]
+                best_r[pick], best_t[pick], best[pick] = r[better], tr[better], score[better]
             rot[t, ids], trans[t, ids] = best_r, best_t
     return BodyMotion(rot, trans)
