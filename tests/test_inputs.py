@@ -341,3 +341,19 @@ def test_fuzzed_inputs_give_clean_errors():
     assert sum(counts.values()) == 160
     assert outcomes <= {"accepted", "clean error"}, counts
     assert sum(n for (_, o), n in counts.items() if o == "clean error") > 100
+
+
+def test_sparse_point_clouds_need_no_memory_for_a_wide_closing(tmp_path):
+    # Eight corners of a box as a point cloud (a PLY frame that lost its faces):
+    # the gaps to bridge span the whole grid. A ball-shaped morphology structure
+    # that wide ran out of memory (found by fuzz_inputs.py, seed 1).
+    corners = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
+    folder = tmp_path / "clouds"
+    folder.mkdir()
+    for t in range(2):
+        trimesh.PointCloud(corners + [0.2 * t, 0.0, 0.0]).export(folder / f"{t}.ply")
+    seq = open_input(folder, VoxelOptions(resolution=16))
+    assert input_kind(folder) == "points"
+    for t in range(2):
+        frame = seq.frame(t)
+        assert frame.shape == seq.grid.shape and frame.sum() >= 8

@@ -257,15 +257,15 @@ def voxelize_points(points: np.ndarray, grid: Grid, radius: int) -> np.ndarray:
     vol[tuple(ijk[inside].T)] = True
     if radius <= 0:
         return ndimage.binary_fill_holes(vol)
-    r = np.arange(-radius, radius + 1)
-    ball = (r[:, None, None] ** 2 + r[None, :, None] ** 2 + r[None, None, :] ** 2) <= radius**2
     # Thicken the sampled shell until it is tight, fill what it encloses, then
     # take the thickening off again (padded, so that the grid's border does not
-    # stop the erosion).
+    # stop the erosion): a closing by a ball of the radius, done with distance
+    # transforms, whose cost does not grow with the radius as morphology with a
+    # ball-shaped structure's does (a 55-voxel ball ran out of memory).
     pad = radius + 1
-    solid = ndimage.binary_fill_holes(ndimage.binary_dilation(np.pad(vol, pad), structure=ball))
-    solid = ndimage.binary_erosion(solid, structure=ball)[(slice(pad, -pad),) * 3]
-    return solid | vol
+    grown = ndimage.distance_transform_edt(~np.pad(vol, pad)) <= radius
+    solid = ndimage.distance_transform_edt(ndimage.binary_fill_holes(grown)) > radius
+    return solid[(slice(pad, -pad),) * 3] | vol
 
 
 def _spacing(points: np.ndarray) -> float:
