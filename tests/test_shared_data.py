@@ -105,6 +105,13 @@ def test_horse_gallop_gives_a_plausible_skeleton():
     assert result.n_bodies >= 5  # a torso and at least four legs' worth of parts
     # Legs hang from the torso: the root has several children.
     assert np.count_nonzero(result.joint_parents == 0) >= 3
+    # The bodies move the mesh better than one rigid motion of all of it could.
+    from mcubed.evaluate import mesh_reconstruction
+
+    rec = mesh_reconstruction(mesh.vertices, result.body_transforms, np.argwhere(occupancy[0]),
+                              result.voxel_labels[: result.voxel_label_offsets[1]], grid)
+    print(f"mesh error {rec.bodies:.1f} per mille ({rec.n_bodies} bodies), one rigid motion {rec.rigid:.1f}")
+    assert rec.bodies < rec.rigid
 
 
 @pytest.fixture(scope="module")

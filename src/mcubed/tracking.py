@@ -4,8 +4,8 @@ Every frame's poses are first registered from the ellipsoid poses
 (`mcubed.registration`). That holds while each body moves less than about its
 own thickness between frames; a galloping horse's legs move several times
 their thickness, their ellipsoids swap and flip, and ICP from there settles on
-wrong poses. (On the horse gallop at 128³, ICP started from the true poses
-keeps the mesh error at 21 ‰, from the ellipsoid poses it reaches 100 ‰.)
+wrong poses (on the horse gallop, ICP started from the true poses stays near
+them: the start is what fails, not the fit).
 
 Once the skeleton is known, a fast body's pose can be searched where it must
 be: hanging from its joint, which its parent (tracked first) carries. Frame
@@ -22,8 +22,8 @@ than ``fast_step`` times its thickness (twice the middle standard deviation of
 its template points): ICP's reach is about a body's thickness. The horse's
 legs move 2.8 to 8 times theirs; no body of the built-in subjects at 128³ moves
 more than 1.3 times its own, and they are left untouched, at no cost. On the
-horse this brings the mesh error from 100.5 to 69.6 ‰ (one rigid motion of the
-whole mesh: 80.7 ‰), for 48 ms per frame more.
+horse at 128³ this brings the mesh error from 100.5 to 68.0 ‰ (one rigid motion
+of the whole mesh: 80.7 ‰; `benchmarks/bench_shared.py`).
 """
 
 from __future__ import annotations
