@@ -190,7 +190,9 @@ def frame_voxels(volume: np.ndarray) -> FrameVoxels:
     lo, hi = b
     crop = volume[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
     # Pad so that voxels on the crop's border see the empty outside.
-    interior = _interior(np.pad(crop, 1))
+    padded = np.zeros(tuple(n + 2 for n in crop.shape), bool)  # (np.pad is slow on small arrays)
+    padded[1:-1, 1:-1, 1:-1] = crop
+    interior = _interior(padded)
     flat, occupied = _nonzero(crop, lo)
     surface = ~interior.ravel()[flat]
     return FrameVoxels(lo=lo, crop=crop, occupied=occupied, surface=surface)
