@@ -100,8 +100,8 @@ class Parameters:
         Repeat steps 1–3 on the largest body too (the paper only repeats them on
         the remainders).
     workers : int or None
-        Threads for the per-frame stages (None: all cores); results do not
-        depend on it.
+        Workers for the per-frame stages (None: all cores; `mcubed.parallel.Threads`,
+        which runs labelling on forked processes); results do not depend on it.
     max_extent : int or None
         Subjects larger than this many voxels are analysed on coarser blocks
         (`mcubed.resolution`); None analyses every input at its own resolution.
