@@ -37,7 +37,9 @@ RESULT_FILES = frozenset({"motion.npz", "ellipsoids.npz", "skeleton.bvh"})
 DEMO_FILES = frozenset({"volumes.npz", "ground_truth.npz", "evaluation.json", "result"})
 DEMO_DEFAULT_SUBJECTS = ("human", "robot_arm", "quadruped")
 DEMO_DEFAULT_RESOLUTION = 128
-DEMO_DEFAULT_FRAMES = 60
+#: The benchmark's length: in 60 frames (2.4 s) the arm's slowest axis turns
+#: through less than half a cycle, too little motion to find all its joints.
+DEMO_DEFAULT_FRAMES = 90
 
 
 class UsageError(McubedError):
