@@ -71,7 +71,7 @@ from .skeleton import (
     forward_joint_positions,
     paper_joints,
 )
-from .surface import frame_voxels, occupied_voxels
+from .surface import frame_voxels, occupancy_crop, occupied_voxels
 from .tracking import TrackingParameters, track_fast_bodies
 from .volumes import Grid, VolumeSequence
 
@@ -579,10 +579,7 @@ def run(
     motion, _ = register_sequence(templates, surfaces, motion, reg, engine=engine, show=show_progress)
     probe = np.unique(np.linspace(0, t_count - 1, min(t_count, params.refine.probe_frames)).round().astype(int))
     probe = [int(t) for t in probe if t != 0]
-    crops = {}
-    for t in probe:
-        fv = frame_voxels(volumes.frame(t))
-        crops[t] = (fv.lo, fv.crop)
+    crops = {t: occupancy_crop(volumes.frame(t)) for t in probe}
     ref_labels, motion = refine_bodies(ref_occupied, ref_voxels.surface, normals0, ref_labels, motion,
                                        surfaces, crops, reg, params.refine)
     ref_labels, motion, mapping = merge_and_prune(ref_occupied, ref_voxels.surface, normals0, ref_labels,

@@ -178,17 +178,24 @@ def occupied_voxels(volume: np.ndarray) -> np.ndarray:
     return _nonzero(volume[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]], lo)[1]
 
 
+def occupancy_crop(volume: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The bounding box of a volume's occupied voxels: its first voxel ``lo`` [3]
+    and the volume's view on it (an empty crop at the origin for an empty volume)."""
+    b = _bounds(volume)
+    if b is None:
+        return np.zeros(3, int), np.zeros((0, 0, 0), bool)
+    lo, hi = b
+    return lo, volume[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
+
+
 def frame_voxels(volume: np.ndarray) -> FrameVoxels:
     """Occupied and surface voxels of a bool volume [X, Y, Z].
 
     Returns an empty `FrameVoxels` (no occupied voxel) for an empty volume.
     """
-    b = _bounds(volume)
-    if b is None:
-        return FrameVoxels(np.zeros(3, int), np.zeros((0, 0, 0), bool),
-                           np.zeros((0, 3), np.int16), np.zeros(0, bool))
-    lo, hi = b
-    crop = volume[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
+    lo, crop = occupancy_crop(volume)
+    if crop.size == 0:
+        return FrameVoxels(lo, crop, np.zeros((0, 3), np.int16), np.zeros(0, bool))
     # Pad so that voxels on the crop's border see the empty outside.
     padded = np.zeros(tuple(n + 2 for n in crop.shape), bool)  # (np.pad is slow on small arrays)
     padded[1:-1, 1:-1, 1:-1] = crop
