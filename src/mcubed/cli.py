@@ -559,7 +559,7 @@ def cmd_convert(args: argparse.Namespace) -> int:
     if input_path.exists() and out.resolve() == input_path.resolve():
         raise McubedError(f"{out}: would overwrite the input")
     kind = input_kind(input_path)
-    volumes = open_input(input_path, _voxel_options(args))
+    volumes = open_input(input_path, _voxel_options(args), kind)
     occupancy = np.empty((volumes.n_frames,) + volumes.grid.shape, dtype=bool)
     for t in range(volumes.n_frames):
         occupancy[t] = volumes.frame(t)

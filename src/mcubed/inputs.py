@@ -116,7 +116,8 @@ def input_kind(path: str | Path) -> str:
                            "grid.json, NRRD, NIfTI or binvox volumes, meshes or point clouds)")
 
 
-def open_input(path: str | Path, options: VoxelOptions | None = None) -> VolumeSequence:
+def open_input(path: str | Path, options: VoxelOptions | None = None,
+               kind: str | None = None) -> VolumeSequence:
     """Open any input kind as a validated `VolumeSequence`.
 
     Parameters
@@ -125,6 +126,8 @@ def open_input(path: str | Path, options: VoxelOptions | None = None) -> VolumeS
     options : VoxelOptions, optional
         For meshes and point clouds (and the frame rate / up axis of files that
         record none).
+    kind : str, optional
+        The kind, if the caller has already told it by `input_kind`.
 
     Raises
     ------
@@ -133,7 +136,7 @@ def open_input(path: str | Path, options: VoxelOptions | None = None) -> VolumeS
     """
     options = options or VoxelOptions()
     path = Path(path)
-    kind = input_kind(path)
+    kind = kind or input_kind(path)
     if kind == "volumes":
         return open_volumes(path)
     if kind == "slices":
@@ -144,7 +147,9 @@ def open_input(path: str | Path, options: VoxelOptions | None = None) -> VolumeS
         return open_volume_file(path, options.fps, options.up)
     if kind == "mesh":
         return _mesh_sequence(path, options)
-    return _point_sequence(path, options)
+    if kind == "points":
+        return _point_sequence(path, options)
+    raise ValueError(f"unknown input kind {kind!r} (one of {', '.join(INPUT_KINDS)})")
 
 
 # --------------------------------------------------------------------------- meshes
