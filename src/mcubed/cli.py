@@ -126,12 +126,15 @@ examples:
 
   mcubed run scan.nii.gz --out result/            # 4-D NIfTI (or NRRD, binvox frames)
   mcubed run horse.npz --out result/ --voxel-size 0.02   # mesh sequence, voxelised
+  mcubed run stacks/ --out result/                # grid.json + per-frame slice images
+  mcubed run frames/ --out result/ --dask tcp://head:8786  # per-frame stages on a cluster
 
 INPUT is an .npz with occupancy [T, X, Y, Z] (bool or integer), origin [3],
 voxel_size and optional fps and up, or a folder of per-frame .npy volumes with a
 grid.json holding the same metadata (see the README, "Input contract"). Other
 kinds are detected from the path: NRRD, NIfTI and binvox files (or folders of
-them), mesh sequences (.npz of vertices and faces, or a folder of per-frame
+them), a grid.json beside per-frame folders of slice images (PNG/TIFF) or
+multi-page TIFFs, mesh sequences (.npz of vertices and faces, or a folder of per-frame
 .obj/.ply/.off/.stl/.glb) and point clouds (.npz of points and point_offsets, or
 a folder of per-frame .ply/.xyz), the last two voxelised (--voxel-size).
 DIR receives motion.npz, ellipsoids.npz and skeleton.bvh; it is written
