@@ -166,10 +166,10 @@ def rodrigues(omega: np.ndarray) -> np.ndarray:
     small = theta < 1e-12
     k = omega / np.where(small, 1.0, theta)[..., None]
     kx, ky, kz = k[..., 0], k[..., 1], k[..., 2]
-    zero = np.zeros_like(kx)
-    cross = np.stack([np.stack([zero, -kz, ky], -1),
-                      np.stack([kz, zero, -kx], -1),
-                      np.stack([-ky, kx, zero], -1)], -2)
+    cross = np.zeros(k.shape[:-1] + (3, 3))
+    cross[..., 0, 1], cross[..., 0, 2] = -kz, ky
+    cross[..., 1, 0], cross[..., 1, 2] = kz, -kx
+    cross[..., 2, 0], cross[..., 2, 1] = -ky, kx
     s, c = np.sin(theta)[..., None, None], np.cos(theta)[..., None, None]
     out = np.eye(3) + s * cross + (1.0 - c) * (cross @ cross)
     out[small] = np.eye(3)
@@ -232,7 +232,8 @@ def register_frame(
         y = x.copy()
         y[valid] = target[idx]
         # Median per body (the upper middle element; padding sorts last).
-        med = np.sort(dist, axis=1)[rows, counts // 2]
+        mid = counts // 2
+        med = np.partition(dist, np.unique(mid), axis=1)[rows, mid]
         med[~present] = 0.0
         keep = dist <= np.maximum(params.trim_factor * med, params.min_trim_voxels)[:, None]
         w = keep.astype(float)
