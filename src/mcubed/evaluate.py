@@ -694,7 +694,7 @@ def correspondence_bodies(vertices: np.ndarray, body_transforms: np.ndarray | No
     """
     from scipy.spatial import cKDTree
 
-    from .identification import IdentifyParameters, identify_bodies
+    from .identification import IdentifyParameters, identify_bodies, linkage_groups
 
     v = np.asarray(vertices, dtype=float)
     diag = float(np.linalg.norm(np.ptp(v[0], axis=0)))
@@ -716,11 +716,6 @@ def correspondence_bodies(vertices: np.ndarray, body_transforms: np.ndarray | No
         out["recovered_segmentation_error"] = 1000.0 * _rigid_parts_error(v, recovered) / diag
         # As many bodies from the vertex paths: the same average linkage of the
         # integrals, cut into k groups instead of at T_sp.
-        from scipy.cluster.hierarchy import fcluster, linkage
-        from scipy.spatial.distance import squareform
-
-        integrals = 0.5 * (ident.integrals + ident.integrals.T)
-        np.fill_diagonal(integrals, 0.0)
-        groups = fcluster(linkage(squareform(integrals, checks=False), "average"), k, "maxclust")
+        groups = linkage_groups(ident.integrals, n_groups=k)
         out["correspondence_error_same_count"] = 1000.0 * _rigid_parts_error(v, groups[sample_of]) / diag
     return out

@@ -160,7 +160,7 @@ def identify_bodies(
     w = np.maximum(np.asarray(weights, dtype=float), 1e-9)
     first = centers[0]
     target = (w[:, None] * first).sum(0) / w.sum() if gravity_center is None else gravity_center
-    groups = _linkage_groups(integrals, t_sp) if params.grouping == "linkage" else None
+    groups = linkage_groups(integrals, t_sp) if params.grouping == "linkage" else None
     body = np.full(n, -1, dtype=np.intp)
     seeds: list[int] = []
     while (body < 0).any():
@@ -177,8 +177,10 @@ def identify_bodies(
     return Identification(body_of_path=body, seeds=seeds, integrals=integrals, t_sp=t_sp)
 
 
-def _linkage_groups(integrals: np.ndarray, t_sp: float) -> np.ndarray:
-    """Average-linkage groups of paths whose mean cross-pair I stays below ``t_sp``."""
+def linkage_groups(integrals: np.ndarray, t_sp: float | None = None,
+                   n_groups: int | None = None) -> np.ndarray:
+    """Average-linkage groups of paths: those whose mean cross-pair I stays below
+    ``t_sp``, or, given ``n_groups`` instead, the tree cut into that many."""
     from scipy.cluster.hierarchy import fcluster, linkage
     from scipy.spatial.distance import squareform
 
@@ -188,4 +190,6 @@ def _linkage_groups(integrals: np.ndarray, t_sp: float) -> np.ndarray:
     sym = 0.5 * (integrals + integrals.T)
     np.fill_diagonal(sym, 0.0)
     tree = linkage(squareform(sym, checks=False), method="average")
+    if n_groups is not None:
+        return fcluster(tree, n_groups, criterion="maxclust").astype(np.intp)
     return fcluster(tree, t_sp, criterion="distance").astype(np.intp)
