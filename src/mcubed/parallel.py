@@ -39,6 +39,11 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def _count(workers: int | None) -> int:
+    """Workers asked for (None: all cores), at least one."""
+    return default_workers() if workers is None else max(1, int(workers))
+
+
 def _in_order(submit: Callable[[Any], Any], items: Iterable[Any], window: int) -> Iterator[Any]:
     """Results of ``submit(item)`` futures in item order, with at most ``window``
     in flight, so a long sequence never has more than a few frames' results
@@ -58,7 +63,7 @@ def _in_order(submit: Callable[[Any], Any], items: Iterable[Any], window: int) -
 
 def map_ordered(fn: Callable[[T], R], items: Iterable[T], workers: int | None = None) -> Iterator[R]:
     """``map(fn, items)`` on ``workers`` threads (default: all cores), in order."""
-    n = default_workers() if workers is None else max(1, int(workers))
+    n = _count(workers)
     if n == 1:
         yield from map(fn, items)
         return
@@ -152,7 +157,7 @@ class Processes:
     def map(self, fn: Callable[..., R], items: Iterable[Any], gil_bound: bool = False,
             **shared: Any) -> Iterator[R]:
         """``fn(item, **shared)`` for each item, in order."""
-        n = default_workers() if self.workers is None else max(1, int(self.workers))
+        n = _count(self.workers)
         if n == 1 or not self.available():
             yield from map_ordered(partial(fn, **shared), items, n)
             return
