@@ -624,8 +624,6 @@ def mesh_reconstruction(vertices: np.ndarray, body_transforms: np.ndarray, occup
     """
     from scipy.spatial import cKDTree
 
-    from .bodies import kabsch
-
     v = np.asarray(vertices, dtype=float)
     keep = labels0 >= 0
     _, nearest = cKDTree(occupied0[keep]).query(grid.to_voxel(v[0]), k=1)
@@ -636,12 +634,7 @@ def mesh_reconstruction(vertices: np.ndarray, body_transforms: np.ndarray, occup
     moved = np.einsum("tvij,vj->tvi", per_vertex[..., :3, :3], v[0]) + per_vertex[..., :3, 3]
     diag = float(np.linalg.norm(np.ptp(v[0], axis=0)))
     err_bodies = np.sqrt(np.mean(np.sum((moved - v) ** 2, axis=-1)))
-    # Best rigid motion of all vertices per frame (Kabsch about the centroids).
-    c = v.mean(axis=1)
-    a, b = v[0] - c[0], v - c[:, None]
-    r = kabsch(np.einsum("tvi,vj->tij", b, a))
-    rigid = np.einsum("tij,vj->tvi", r, a) + c[:, None] - v
-    err_rigid = np.sqrt(np.mean(np.sum(rigid**2, axis=-1)))
+    err_rigid = _rigid_parts_error(v, np.zeros(v.shape[1], dtype=np.intp))  # all vertices as one
     return MeshReconstruction(bodies=1000.0 * err_bodies / diag, rigid=1000.0 * err_rigid / diag,
                               n_bodies=int(np.unique(body).size))
 

@@ -52,9 +52,7 @@ from .matching import (
     predict,
     track_frame,
 )
-from .parallel import DaskEngine, Threads
-
-Engine = Threads | DaskEngine
+from .parallel import DaskEngine, Processes, Threads
 from .progress import progress
 from .refinement import RefineParameters, merge_and_prune, refine_bodies
 from .registration import (
@@ -74,6 +72,9 @@ from .skeleton import (
 from .surface import frame_voxels, occupancy_crop, occupied_voxels
 from .tracking import TrackingParameters, track_fast_bodies
 from .volumes import Grid, VolumeSequence
+
+#: What runs the per-frame stages (`mcubed.parallel`).
+Engine = Threads | Processes | DaskEngine
 
 
 @dataclass(frozen=True)
