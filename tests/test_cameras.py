@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 
 from mcubed.errors import InputError
-from mcubed.studio.cameras import Camera, read_cameras_json, ring_cameras, write_cameras_json
+from mcubed.studio.cameras import (
+    Camera,
+    read_cameras_json,
+    ring_cameras,
+    write_cameras_json,
+)
 
 
 def test_ring_cameras_see_the_target_at_the_image_centre():

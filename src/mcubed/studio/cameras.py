@@ -24,8 +24,13 @@ from ..errors import InputError
 from ..output import atomic_file
 
 __all__ = [
-    "Camera", "look_at", "ring_cameras", "read_cameras_json", "write_cameras_json",
-    "cameras_to_json", "cameras_from_json",
+    "Camera",
+    "cameras_from_json",
+    "cameras_to_json",
+    "look_at",
+    "read_cameras_json",
+    "ring_cameras",
+    "write_cameras_json",
 ]
 
 #: Tolerance of the orthonormality test on R (|R Rᵀ − I| and |det R − 1|).
