@@ -309,8 +309,15 @@ def _one_body(points, normals, labels, small, large, motion, surfaces, probe, re
     # forgives since a symmetric surface stays on itself).
     own_s = own_u[sel_s]
     by_l = inconsistency(points[sel_s], np.full(sel_s.size, large), motion, surfaces, probe, params.quantile)
-    if (by_l > tol).mean() - (own_s > tol).mean() > 0.25:
+    extra_by_l = (by_l > tol).mean() - (own_s > tol).mean()
+    if extra_by_l > 0.25:
         return False
+    # The larger body's own pose is itself one pose for both: it adds nothing
+    # unexplained to the larger body, so if it adds little to the smaller one the
+    # test is passed without registering (most candidates are slivers the
+    # identification split off a body).
+    if extra_by_l <= params.merge_extra:
+        return True
     both = np.concatenate([sel_s, sel_l])
     tpl = Templates(points[both], normals[both], np.zeros(both.size, np.int64), 1)
 
@@ -414,10 +421,26 @@ def merge_and_prune(
         if not merged:
             break
     # Bodies too small to be parts go to the neighbour they touch most.
+    labels = _absorb_small(occupied, labels, alive, into, small_body_floor(len(labels), params))
+    return _renumber(labels, motion, alive, into)
+
+
+def small_body_floor(n_voxels: int, params: RefineParameters) -> int:
+    """Fewest reference voxels a body may have: smaller ones are slivers, not parts."""
+    return max(20, int(params.min_body * n_voxels))
+
+
+def _absorb_small(occupied: np.ndarray, labels: np.ndarray, alive: np.ndarray, into: np.ndarray,
+                  floor: int) -> np.ndarray:
+    """Give every living body under ``floor`` voxels to the living neighbour it
+    touches most (the largest body if it touches none), smallest first; updates
+    ``alive`` and ``into`` in place and returns the new labels."""
+    from .skeleton import contact_counts
+
+    n = len(alive)
     sizes = np.bincount(labels, minlength=n)
-    floor = max(20, int(params.min_body * len(labels)))
     contact = contact_counts(occupied, labels, n)
-    for b in np.argsort(sizes):
+    for b in np.argsort(sizes, kind="stable"):
         if not alive[b] or sizes[b] >= floor or alive.sum() == 1:
             continue
         touch = np.where(alive, contact[b], -1)
@@ -430,8 +453,12 @@ def merge_and_prune(
         alive[b] = False
         sizes = np.bincount(labels, minlength=n)
         contact = contact_counts(occupied, labels, n)
+    return labels
+
+
+def _renumber(labels, motion, alive, into):
     keep = np.flatnonzero(alive)
-    mapping = np.full(n, -1, dtype=np.int64)
+    mapping = np.full(len(alive), -1, dtype=np.int64)
     mapping[keep] = np.arange(keep.size)
     mapping = mapping[into]
     return (mapping[labels].astype(labels.dtype),
