@@ -241,6 +241,9 @@ def build_parser() -> argparse.ArgumentParser:
     skel.add_argument("--no-tracking", action="store_true",
                       help="do not track bodies that move over twice their thickness per frame "
                            "down the skeleton (mcubed.tracking)")
+    skel.add_argument("--no-smoothing", action="store_true",
+                      help="keep every frame's registered body poses as they are (default: "
+                           "smooth them over time, the strength chosen by cross-validation)")
     skel.add_argument("--joints", choices=("motion", "paper"),
                       help="'motion' (default): joints fixed in both bodies, from their motion; "
                            "'paper': per-frame joints by axis growing")
@@ -376,6 +379,8 @@ def parameters_from_args(args: argparse.Namespace):
         top["refine"] = replace(p.refine, enabled=False)
     if args.no_tracking:
         top["tracking"] = replace(p.tracking, enabled=False)
+    if args.no_smoothing:
+        top["smoothing"] = False
     p = replace(p, fit=replace(p.fit, **fit), match=replace(p.match, **match),
                 identify=replace(p.identify, **ident), **top)
     p.validate()

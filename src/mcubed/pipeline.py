@@ -54,6 +54,7 @@ from .matching import (
 )
 from .parallel import DaskEngine, Processes, Threads
 from .progress import progress
+from .smoothing import smooth_motion
 from .refinement import RefineParameters, merge_and_prune, refine_bodies
 from .registration import (
     FrameSurfaces,
@@ -93,6 +94,9 @@ class Parameters:
         Fast bodies tracked down the skeleton (`mcubed.tracking`).
     joints : str
         ``"motion"`` (default) or ``"paper"`` (see `mcubed.skeleton`).
+    smoothing : bool
+        Smooth the body poses over time, with the strength chosen by
+        cross-validation (`mcubed.smoothing`).
     iterative : bool
         Repeat steps 1–3 on each remainder after removing the largest body.
     max_depth : int
@@ -118,6 +122,7 @@ class Parameters:
     refine: RefineParameters = field(default_factory=RefineParameters)
     tracking: TrackingParameters = field(default_factory=TrackingParameters)
     joints: str = "motion"
+    smoothing: bool = True
     iterative: bool = True
     max_depth: int = 4
     min_part_voxels: float = 0.004
@@ -203,13 +208,15 @@ class Result:
         The ellipsoids that define the final bodies (from the pass that found each).
     body_of_path : ndarray [N]
     motion : BodyMotion
-        Body poses (voxel units).
+        Poses that move the skeleton (voxel units): the registered poses,
+        smoothed over time unless ``parameters.smoothing`` is off.
     skeleton : Skeleton
         Bodies in tree order: body 0 is the root and parents precede children.
     joint_positions : ndarray [T, B, 3]
         World positions of the joints (joint b is where body b hangs from its parent).
     body_transforms : ndarray [T, B, 4, 4]
-        World poses: a point x0 of body b in frame 0 is at ``M[t,b] @ inv(M[0,b]) @ x0``.
+        World poses as registered to each frame's voxels: a point x0 of body b
+        in frame 0 is at ``M[t,b] @ inv(M[0,b]) @ x0``.
     voxel_labels : ndarray [Σ M_t] int16
     voxel_label_offsets : ndarray [T + 1] int64
     body_names, joint_names : list of str
@@ -637,10 +644,16 @@ def run(
                                          joint_planes=_joint_planes(skeleton, ref_occupied, ref_labels))
     reference = ReferenceLabels.from_points(ref_occupied, ref_labels, n_bodies)
 
+    # The skeleton moves by smoothed poses: registration noise, not motion, is
+    # what makes joints jitter from frame to frame. The bodies keep the poses
+    # their voxels gave, which are what carries each voxel (labels, transforms).
+    # The paper's per-frame joints are kept as the paper has them.
+    smooth = params.smoothing and params.joints != "paper"
+    articulated = smooth_motion(motion, skeleton.joints) if smooth else motion
     if params.joints == "paper":
         joints_vox = paper_joints(paths, body_of_path, skeleton)
     else:
-        joints_vox = forward_joint_positions(skeleton, motion)
+        joints_vox = forward_joint_positions(skeleton, articulated)
     grid = volumes.grid
     joint_positions = grid.to_world(joints_vox)
     body_transforms = _world_transforms(motion, grid)
@@ -657,7 +670,7 @@ def run(
         passes=passes,
         paths=paths,
         body_of_path=body_of_path,
-        motion=motion,
+        motion=articulated,
         skeleton=skeleton,
         joint_positions=joint_positions,
         body_transforms=body_transforms,

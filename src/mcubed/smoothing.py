@@ -1,0 +1,159 @@
+"""Temporal smoothing of body poses, with its strength chosen by the data.
+
+Frame-by-frame registration leaves each pose with a little independent noise
+(a fraction of a voxel, a fraction of a degree), which forward kinematics turns
+into joints that jitter: their acceleration is several times the true motion's.
+The seed's per-frame joints "may jump" for the same reason.
+
+Each body's rotation-matrix entries and translation are smoothed over time by
+the Whittaker smoother (penalised least squares on second differences), whose
+one parameter λ is chosen by generalised cross-validation (GCV) for every body
+and quantity on its own. With the discrete cosine transform the smoother is
+diagonal, so both the fit and the GCV score cost O(T log T) per λ (Garcia,
+"Robust smoothing of gridded data in one and higher dimensions with missing
+values", CSDA 2010). GCV needs no noise level, frame rate or window length: a
+galloping leg keeps its fast turns, a resting one loses its jitter. The smoothed
+rotations are projected back onto SO(3), so poses stay rigid.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.fft import dct, idct
+from scipy.optimize import minimize_scalar
+
+from .bodies import BodyMotion
+
+__all__ = ["whittaker_gcv", "smooth_motion"]
+
+#: Search range of log10 λ. Below 1e-3 the smoother returns its input; above
+#: 1e8 it returns the linear trend for any sequence of up to 10⁴ frames.
+_LOG_LAMBDA = (-3.0, 8.0)
+#: Tukey's biweight cut-off, in multiples of the median residual norm: the
+#: median norm of Gaussian noise in 3 components is about 1.5 σ, so frames
+#: beyond about 5 σ get no weight and those beyond about 3 σ less than half.
+_BIWEIGHT = 3.5
+_ROBUST_ROUNDS = 3
+_IMPUTE_ROUNDS = 5
+
+
+def _smoother(n: int):
+    """The DCT eigenvalues of the second-difference penalty for ``n`` frames."""
+    return (2.0 - 2.0 * np.cos(np.pi * np.arange(n) / n)) ** 2
+
+
+def _fit(y: np.ndarray, eig: np.ndarray, lam: float | None = None) -> tuple[np.ndarray, float]:
+    """Whittaker smooth of the columns of ``y`` with λ, or the GCV-best λ."""
+    n = y.shape[0]
+    spectrum = dct(y, type=2, norm="ortho", axis=0)
+    if lam is not None:
+        keep = 1.0 / (1.0 + lam * eig)
+        return idct(keep[:, None] * spectrum, type=2, norm="ortho", axis=0), lam
+    power = np.sum(spectrum**2, axis=1)
+
+    def gcv(log_lam: float) -> float:
+        keep = 1.0 / (1.0 + 10.0**log_lam * eig)
+        rss = float(np.sum((1.0 - keep) ** 2 * power))
+        return n * rss / (n - float(keep.sum())) ** 2
+
+    best = minimize_scalar(gcv, bounds=_LOG_LAMBDA, method="bounded", options={"xatol": 1e-3})
+    lam = 10.0 ** float(best.x)
+    keep = 1.0 / (1.0 + lam * eig)
+    return idct(keep[:, None] * spectrum, type=2, norm="ortho", axis=0), lam
+
+
+def whittaker_gcv(y: np.ndarray, robust: bool = True, pin_first: bool = False) -> tuple[np.ndarray, float]:
+    """Smooth the columns of ``y`` [T, K] with one GCV-chosen λ.
+
+    The least-squares line of each column is taken out first and put back
+    after: the cosine transform mirrors the series at its ends, which would
+    bend a trend (a subject walking off) there.
+
+    With ``robust``, frames whose residual is an outlier among all frames'
+    (Tukey's biweight on the residual norm, scaled by its median) are given
+    less weight, so that a registration that slipped for a frame or two is
+    bridged instead of smeared over its neighbours. Weights enter by
+    imputation: a down-weighted frame is replaced by the blend of its value and
+    the current fit, and the blend smoothed again, which converges to the
+    weighted smoother and keeps every step diagonal in the cosine basis.
+
+    With ``pin_first``, the fit is constrained to pass through the first
+    frame: the exact solution of the constrained problem adds to the free fit
+    the smoother's response to an impulse at frame 0, scaled to close the gap.
+
+    Parameters
+    ----------
+    y : ndarray [T, K]
+    robust : bool
+    pin_first : bool
+
+    Returns
+    -------
+    smoothed : ndarray [T, K]
+    lam : float
+        The chosen λ (0 when ``T`` is too short to smooth).
+    """
+    y = np.asarray(y, dtype=np.float64)
+    n = y.shape[0]
+    if n < 5:
+        return y.copy(), 0.0
+    t = np.arange(n, dtype=np.float64)
+    design = np.stack([np.ones(n), t - t.mean()], axis=1)
+    coef, *_ = np.linalg.lstsq(design, y, rcond=None)
+    trend = design @ coef
+    data = y - trend
+    eig = _smoother(n)
+    fit, lam = _fit(data, eig)
+    if robust:
+        for _ in range(_ROBUST_ROUNDS):
+            residual = np.linalg.norm(data - fit, axis=1)
+            scale = float(np.median(residual))
+            if scale <= 0.0:
+                break
+            u = residual / (_BIWEIGHT * scale)
+            weight = np.where(u < 1.0, (1.0 - u**2) ** 2, 0.0)
+            if weight.min() > 0.5:  # no outliers: the plain fit stands
+                break
+            for _ in range(_IMPUTE_ROUNDS):
+                fit, _ = _fit(weight[:, None] * data + (1.0 - weight[:, None]) * fit, eig, lam)
+    if pin_first:
+        impulse = np.zeros((n, 1))
+        impulse[0] = 1.0
+        response, _ = _fit(impulse, eig, lam)
+        fit = fit + response * ((data[0] - fit[0]) / response[0, 0])
+    return trend + fit, lam
+
+
+def _nearest_rotations(m: np.ndarray) -> np.ndarray:
+    """The rotations nearest (Frobenius) to matrices [..., 3, 3]."""
+    u, _, vt = np.linalg.svd(m)
+    flip = np.linalg.det(u @ vt) < 0
+    u[flip, :, -1] *= -1.0
+    return u @ vt
+
+
+def smooth_motion(motion: BodyMotion, centers: np.ndarray) -> BodyMotion:
+    """Every body's poses smoothed over time (see the module docstring).
+
+    Parameters
+    ----------
+    motion : BodyMotion
+    centers : ndarray [B, 3]
+        A point of each body in the reference frame (its joint): its path is
+        what is smoothed, rather than the translation, which is the path of the
+        grid origin, a long lever away, that every rotation error swings.
+
+    Rotations and paths get a λ each, as their noise differs in kind and
+    units. Frame 0 keeps the identity poses of the reference frame: both
+    smooths are pinned there.
+    """
+    t_count, n_bodies = motion.rotations.shape[:2]
+    rotations = np.empty_like(motion.rotations)
+    paths = np.empty_like(motion.translations)
+    for b in range(n_bodies):
+        r, _ = whittaker_gcv(motion.rotations[:, b].reshape(t_count, 9), pin_first=True)
+        rotations[:, b] = r.reshape(t_count, 3, 3)
+        path = motion.rotations[:, b] @ centers[b] + motion.translations[:, b]
+        paths[:, b], _ = whittaker_gcv(path, pin_first=True)
+    rotations = _nearest_rotations(rotations)
+    return BodyMotion(rotations, paths - np.einsum("tbij,bj->tbi", rotations, centers))
