@@ -22,7 +22,7 @@ def test_noise_is_reduced_and_the_motion_kept():
     after = np.sqrt(np.mean((smooth - truth) ** 2))
     assert after < 0.5 * before
     # Acceleration, what jitter inflates, comes back near the truth's.
-    acc = lambda p: np.mean(np.linalg.norm(np.diff(p, 2, axis=0), axis=1))  # noqa: E731
+    acc = lambda p: np.mean(np.linalg.norm(np.diff(p, 2, axis=0), axis=1))
     assert acc(smooth) < 1.5 * acc(truth) < acc(noisy)
 
 
@@ -39,7 +39,7 @@ def test_a_slipped_frame_is_bridged_not_smeared():
     noisy[45] += [0.8, -0.8, 0.5]  # one registration that slipped
     robust, _ = whittaker_gcv(noisy, robust=True)
     plain, _ = whittaker_gcv(noisy, robust=False)
-    err = lambda s: np.linalg.norm(s - truth, axis=1)  # noqa: E731
+    err = lambda s: np.linalg.norm(s - truth, axis=1)
     assert err(robust)[43:48].max() < 0.5 * err(plain)[43:48].max()
     assert err(robust)[43:48].max() < 0.1
 
@@ -61,7 +61,7 @@ def test_smoothed_poses_are_rotations_and_follow_the_body():
     np.testing.assert_allclose(out.rotations @ np.swapaxes(out.rotations, -1, -2),
                                np.broadcast_to(np.eye(3), out.rotations.shape), atol=1e-9)
     assert np.all(np.linalg.det(out.rotations) > 0)
-    moved = lambda m: np.einsum("tbij,bj->tbi", m.rotations, centers) + m.translations  # noqa: E731
+    moved = lambda m: np.einsum("tbij,bj->tbi", m.rotations, centers) + m.translations
     assert np.abs(moved(out) - path).mean() < 0.6 * np.abs(moved(noisy) - path).mean()
 
 

@@ -24,7 +24,7 @@ from scipy.optimize import minimize_scalar
 
 from .bodies import BodyMotion
 
-__all__ = ["whittaker_gcv", "smooth_motion"]
+__all__ = ["smooth_motion", "whittaker_gcv"]
 
 #: Search range of log10 λ. Below 1e-3 the smoother returns its input; above
 #: 1e8 it returns the linear trend for any sequence of up to 10⁴ frames.
