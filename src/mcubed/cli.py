@@ -271,6 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_voxel_flags(conv)
     conv.set_defaults(func=cmd_convert)
 
+    # ---- carve (step 0: studio images to volumes)
+    _add_carve_parser(sub, common)
+
     # ---- demo
     demo = sub.add_parser(
         "demo", parents=[common], formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -573,6 +576,104 @@ def cmd_convert(args: argparse.Namespace) -> int:
               f"{'×'.join(map(str, g.shape))} voxels of {g.voxel_size:g}, origin {list(g.origin)}, "
               f"fps {g.fps:g}, up {g.up}")
     return 0
+
+
+# --------------------------------------------------------------------------- carve (step 0)
+
+_CARVE_EXAMPLES = """\
+examples:
+  mcubed carve studio/ -o volumes.npz
+  mcubed carve studio/ -o frames/ --resolution 256         # folder of .npy frames + grid.json
+  mcubed carve studio/ -o volumes.npz --grid -1,-1,0,0.02,100,100,100 --masks-out masks/
+  mcubed run studio/ --out result/                         # images to BVH in one go
+
+STUDIO is a folder with the calibration (cameras.json, calibration/<camera>.yml
+|.xml|.txt or calibration.yml), images/<camera>/<frame>.png (or images/<camera>.mp4),
+optional masks/<camera>/<frame>.png and background/<camera>.png (see the README,
+"Studio data set"). OUT ending in .npz is one archive (the input contract); any
+other OUT is a folder of per-frame .npy volumes beside a grid.json, written frame
+by frame (for long sequences). --grid fixes the grid: the centre of voxel
+(0, 0, 0), the voxel size and the voxel counts; without it the grid is fitted
+around the subject with --resolution voxels along its longest axis.
+"""
+
+
+def _add_carve_parser(sub, common) -> None:
+    from .studio.hull_sequence import DEFAULT_RESOLUTION
+
+    carve = sub.add_parser(
+        "carve", parents=[common], formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="carve a studio's camera images into a volume sequence (visual hulls)",
+        description=textwrap.fill(
+            "Step 0: take silhouettes from a studio's calibrated, synchronised camera "
+            "images (background subtraction, or the studio's own masks) and carve their "
+            "visual hull on a voxel grid, frame by frame; write the volumes as the "
+            "pipeline's input."),
+        epilog=_CARVE_EXAMPLES,
+    )
+    carve.add_argument("studio", metavar="STUDIO", help="studio folder")
+    carve.add_argument("--out", "-o", metavar="OUT", required=True,
+                       help="volumes.npz, or a folder for per-frame .npy volumes")
+    carve.add_argument("--grid", metavar="X,Y,Z,VOXEL_SIZE,NX,NY,NZ",
+                       help="the grid: centre of voxel (0, 0, 0), voxel size, voxels per axis")
+    carve.add_argument("--resolution", type=_int_at_least(8, 2048), metavar="N",
+                       default=DEFAULT_RESOLUTION,
+                       help=f"voxels along the longest axis of a fitted grid (default {DEFAULT_RESOLUTION})")
+    carve.add_argument("--masks-out", metavar="DIR",
+                       help="also write the silhouettes as DIR/<camera>/<frame>.png")
+    carve.add_argument("--quiet", "-q", action="store_true", help="print nothing")
+    carve.set_defaults(func=cmd_carve)
+
+
+def cmd_carve(args: argparse.Namespace) -> int:
+    from .studio.dataset import open_studio
+    from .studio.hull_sequence import CarveOptions, parse_grid, write_carved
+
+    out = Path(args.out)
+    studio_path = Path(args.studio)
+    if studio_path.exists() and (_same_or_inside(out, studio_path) or _same_or_inside(studio_path, out)):
+        raise McubedError(f"{out}: the output would overwrite the studio {studio_path}")
+    if out.suffix.lower() == ".npz":
+        if out.is_dir():
+            raise McubedError(f"{out}: is a folder")
+    else:
+        _check_frames_folder(out)
+    masks_out = Path(args.masks_out) if args.masks_out else None
+    if masks_out is not None and studio_path.exists() and (
+            _same_or_inside(masks_out, studio_path) or _same_or_inside(masks_out, out)):
+        raise McubedError(f"{masks_out}: the masks would be written inside the studio or the volumes")
+    grid = parse_grid(args.grid) if args.grid else None  # checked before any work
+    studio = open_studio(studio_path)
+    if masks_out is not None:
+        check_output_folder(masks_out, frozenset(studio.names), "silhouettes of this studio")
+    if grid is not None:
+        grid = parse_grid(args.grid, studio.fps, studio.up)
+    start = time.perf_counter()
+    summary = write_carved(studio, out, CarveOptions(grid=grid, resolution=args.resolution),
+                           masks_out=masks_out, show_progress=not args.quiet)
+    seconds = time.perf_counter() - start
+    if not args.quiet:
+        g = summary["grid"]
+        print(f"{studio_path} ({len(studio.cameras)} cameras) -> {out}: {summary['frames']} frames of "
+              f"{'×'.join(map(str, g.shape))} voxels of {g.voxel_size:g}, origin "
+              f"{[round(v, 6) for v in g.origin]}, fps {g.fps:g}, up {g.up}; "
+              f"{summary['occupied_mean']:.0f} occupied voxels per frame; {seconds:.1f} s "
+              f"({1000 * summary['carve_seconds'] / summary['frames']:.0f} ms/frame carving)"
+              + (f"; silhouettes in {masks_out}/" if masks_out else ""))
+    return 0
+
+
+def _check_frames_folder(out: Path) -> None:
+    """A folder output of `mcubed carve` may replace only an earlier one (.npy frames
+    and grid.json)."""
+    if out.exists() and out.is_dir():
+        others = sorted(p.name for p in out.iterdir() if not p.name.startswith(".")
+                        and p.name != "grid.json" and p.suffix.lower() != ".npy")
+        if others:
+            raise McubedError(f"{out}: folder holds files that are not per-frame volumes "
+                              f"({', '.join(others[:3])}); choose an empty or new folder")
+    check_output_folder(out, frozenset(p.name for p in out.iterdir()) if out.is_dir() else frozenset(),
+                        "per-frame volumes")
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:

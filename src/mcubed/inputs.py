@@ -14,6 +14,9 @@ kind               what it is
                    or a folder of per-frame ``.obj .ply .off .stl .glb`` meshes
 ``points``         an ``.npz`` with ``points`` [N, 3] and ``point_offsets``
                    [T + 1], or a folder of per-frame point-cloud ``.ply``/``.xyz``
+``studio``         a folder of calibrated camera images (a ``cameras.json`` or
+                   ``calibration/`` beside ``images/``), carved into visual
+                   hulls frame by frame (`mcubed.studio.hull_sequence`)
 =================  ==========================================================
 
 Meshes and point clouds are voxelised frame by frame, on demand, on one box grid
@@ -39,7 +42,7 @@ from .volumes import DEFAULT_FPS, DEFAULT_UP, Grid, VolumeSequence, open_volumes
 
 __all__ = ["INPUT_KINDS", "MESH_SUFFIXES", "POINT_SUFFIXES", "input_kind", "open_input"]
 
-INPUT_KINDS = ("volumes", "nrrd", "nifti", "binvox", "slices", "mesh", "points")
+INPUT_KINDS = ("volumes", "nrrd", "nifti", "binvox", "slices", "mesh", "points", "studio")
 MESH_SUFFIXES = (".obj", ".ply", ".off", ".stl", ".glb", ".gltf")
 POINT_SUFFIXES = (".ply", ".xyz")
 #: Default voxels along the longest extent of a mesh or point-cloud sequence.
@@ -80,6 +83,10 @@ def input_kind(path: str | Path) -> str:
     if not path.exists():
         raise InputError(path, "no such file or folder")
     if path.is_dir():
+        from .studio.dataset import is_studio
+
+        if is_studio(path):  # calibrated camera images: carved by mcubed.studio
+            return "studio"
         if (path / "grid.json").is_file():
             return "slices" if is_slice_folder(path) else "volumes"
         files = [p for p in sorted(path.iterdir()) if p.is_file()]
@@ -149,6 +156,10 @@ def open_input(path: str | Path, options: VoxelOptions | None = None,
         return _mesh_sequence(path, options)
     if kind == "points":
         return _point_sequence(path, options)
+    if kind == "studio":
+        from .studio.hull_sequence import CarveOptions, studio_volumes
+
+        return studio_volumes(path, CarveOptions(resolution=options.resolution))
     raise ValueError(f"unknown input kind {kind!r} (one of {', '.join(INPUT_KINDS)})")
 
 
