@@ -584,7 +584,7 @@ _CARVE_EXAMPLES = """\
 examples:
   mcubed carve studio/ -o volumes.npz
   mcubed carve studio/ -o frames/ --resolution 256         # folder of .npy frames + grid.json
-  mcubed carve studio/ -o volumes.npz --grid -1,-1,0,0.02,100,100,100 --masks-out masks/
+  mcubed carve studio/ -o volumes.npz --grid=-1,-1,0,0.02,100,100,100 --masks-out masks/
   mcubed run studio/ --out result/                         # images to BVH in one go
 
 STUDIO is a folder with the calibration (cameras.json, calibration/<camera>.yml
@@ -594,7 +594,8 @@ optional masks/<camera>/<frame>.png and background/<camera>.png (see the README,
 other OUT is a folder of per-frame .npy volumes beside a grid.json, written frame
 by frame (for long sequences). --grid fixes the grid: the centre of voxel
 (0, 0, 0), the voxel size and the voxel counts; without it the grid is fitted
-around the subject with --resolution voxels along its longest axis.
+around the subject with --resolution voxels along its longest axis (write
+--grid=X,... with '=' when X is negative).
 """
 
 

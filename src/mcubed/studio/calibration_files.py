@@ -53,7 +53,7 @@ def _open(path: Path):
         raise InputError(path, "no such calibration file")
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as exc:
+    except (cv2.error, SystemError) as exc:  # the parser's error comes wrapped in SystemError
         raise InputError(path, f"not a readable OpenCV FileStorage file ({reason(exc)})") from None
     if not fs.isOpened():
         raise InputError(path, "not a readable OpenCV FileStorage file")

@@ -8,9 +8,14 @@ noise σ. Noise moves a background pixel a little in both; a shadow darkens it
 (α < 1) but keeps its chromaticity (small CD); the subject changes the colour
 (large CD) or the brightness beyond what a shadow does. So a pixel is
 
-* foreground if CD is beyond the noise, or if its brightness rose beyond the
-  noise, or if it darkened below ``shadow_min_brightness`` of the background;
-* background otherwise (noise, or a shadow).
+* foreground if CD is beyond the noise, or if its brightness changed beyond
+  what lighting does: darker than ``shadow_min_brightness`` times the
+  background, or brighter than its inverse;
+* background otherwise (noise, a shadow, or a highlight as Horprasert et al.
+  call a brightening of unchanged chromaticity).
+
+So a subject of the background's own hue is found only where it is much darker
+or brighter than the background: a limit of every colour-based subtraction.
 
 Every threshold comes from the camera's own statistics: σ per channel is the
 robust spread (median absolute deviation) of ``I − E`` over sample frames,
@@ -62,7 +67,8 @@ class SilhouetteOptions:
         brightness change exceeds this many times the camera's noise spread.
     shadow_min_brightness : float
         The darkest a shadow makes the background, as a fraction of its
-        brightness; darker pixels of unchanged chromaticity are foreground.
+        brightness (and the inverse: the brightest a highlight makes it);
+        darker or brighter pixels of unchanged chromaticity are foreground.
     sample_frames : int
         Frames sampled (evenly over the sequence) to learn a background and
         the noise statistics.
@@ -178,8 +184,11 @@ def subtract_background(image: np.ndarray, model: BackgroundModel,
     k = options.noise_factor
     changed_colour = cd > k * model.cd_scale
     noise_only = np.abs(beta) <= k * model.brightness_scale
-    shadow = ~changed_colour & ~noise_only & (alpha < 1.0) & (alpha >= options.shadow_min_brightness)
-    foreground = changed_colour | (~noise_only & ~shadow)
+    # Same chromaticity, brightness changed within what lighting does: a shadow
+    # (darker) or a highlight (brighter, up to the inverse factor).
+    lit = (alpha >= options.shadow_min_brightness) & (alpha <= 1.0 / options.shadow_min_brightness)
+    shadow = ~changed_colour & ~noise_only & lit & (alpha < 1.0)
+    foreground = changed_colour | (~noise_only & ~lit)
     return foreground, shadow
 
 
