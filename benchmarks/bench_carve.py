@@ -19,6 +19,7 @@ import numpy as np
 
 from mcubed.studio.cameras import ring_cameras
 from mcubed.studio.ellipsoid_masks import Ellipsoid, ellipsoid_masks
+from mcubed.studio.silhouettes import BackgroundModel, silhouette
 from mcubed.studio.visual_hull import VisualHull, brute_force_hull, near_silhouette_edge
 from mcubed.volumes import Grid
 
@@ -113,8 +114,9 @@ def main() -> None:
             row["differing_all_on_silhouette_edges"] = bool(
                 near_silhouette_edge(cams, frames[-1], grid, diff).all())
         results.append(row)
+    sil = _silhouette_timing(frames, args.repeats)
     if args.json:
-        print(json.dumps(results, indent=2))
+        print(json.dumps({"hull": results, "silhouettes": sil}, indent=2))
         return
     for r in results:
         line = (f"{r['resolution']}³, {r['views']} views of 640×480: median {r['median_ms']:.1f} ms/frame "
@@ -126,6 +128,44 @@ def main() -> None:
             line += (f"; brute force {r['brute_force_ms']:.0f} ms, {r['voxels_differing']} voxels differ"
                      f"{', all on silhouette edges' if r['differing_all_on_silhouette_edges'] else ' (NOT all on edges)'}")
         print(line)
+    print(f"silhouettes, 8 images of 640×480 with noise against background images: median "
+          f"{sil['median_ms']:.1f} ms per frame (all 8 cameras); IoU with the exact silhouettes "
+          f"{sil['min_iou']:.4f} at worst")
+
+
+def _silhouette_timing(frames, repeats: int) -> dict:
+    """Background subtraction of images made from the exact masks: a textured
+    background per camera, the subject in a shaded colour, sensor noise (σ = 3)."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    h, w = frames[0][0].shape
+    backgrounds = []
+    for _ in frames[0]:
+        bg = cv2.GaussianBlur(rng.uniform(40, 220, (h, w, 3)).astype(np.float32), (0, 0), 15)
+        backgrounds.append(np.clip((bg - bg.mean()) * 3 + 130, 20, 235))
+    xx = np.arange(w, dtype=np.float32)[None, :, None]
+
+    def image(bg, mask):
+        img = bg.copy()
+        shade = np.array([180, 80, 70], np.float32) * (0.8 + 0.2 * np.sin(xx / 11.0))
+        img[mask] = np.broadcast_to(shade, img.shape)[mask]
+        return np.clip(img + rng.normal(0, 3, img.shape), 0, 255).astype(np.uint8)
+
+    def noisy(bg):
+        return np.clip(bg + rng.normal(0, 3, bg.shape), 0, 255).astype(np.uint8)
+
+    images = [[image(bg, m) for bg, m in zip(backgrounds, masks)] for masks in frames]
+    models = [BackgroundModel.fit([images[t][i] for t in range(len(frames))], noisy(bg))
+              for i, bg in enumerate(backgrounds)]
+    times, ious = [], []
+    for t, masks in enumerate(frames):
+        for _ in range(max(1, repeats // 3)):
+            start = time.perf_counter()
+            found = [silhouette(img, m) for img, m in zip(images[t], models)]
+            times.append(time.perf_counter() - start)
+        ious += [float((f & m).sum() / (f | m).sum()) for f, m in zip(found, masks)]
+    return {"median_ms": 1000 * float(np.median(times)), "min_iou": float(min(ious))}
 
 
 if __name__ == "__main__":

@@ -661,6 +661,10 @@ def cmd_carve(args: argparse.Namespace) -> int:
               f"{summary['occupied_mean']:.0f} occupied voxels per frame; {seconds:.1f} s "
               f"({1000 * summary['carve_seconds'] / summary['frames']:.0f} ms/frame carving)"
               + (f"; silhouettes in {masks_out}/" if masks_out else ""))
+    if summary["empty_frames"]:
+        empty = summary["empty_frames"]
+        print(f"{PROG}: warning: {len(empty)} frame(s) have an empty visual hull (first: frame "
+              f"{empty[0]}); 'mcubed run' refuses empty frames", file=sys.stderr)
     return 0
 
 

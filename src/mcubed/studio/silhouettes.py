@@ -124,6 +124,19 @@ class BackgroundModel:
     brightness_scale: float
     learnt: bool = False
 
+    def __post_init__(self):
+        # What every image is compared with, per camera: the background in noise
+        # units, channel planes first, and its squared norm.
+        w = (1.0 / np.asarray(self.sigma, dtype=np.float64)).astype(np.float32)
+        en = np.ascontiguousarray(np.moveaxis(np.asarray(self.colour, np.float32) * w, 2, 0))
+        e2 = en[0] * en[0] + en[1] * en[1] + en[2] * en[2]
+        # Black background pixels have no brightness to scale: α = 0 there, so CD = |I|.
+        inv_e2 = np.where(e2 > 1e-6, 1.0 / np.maximum(e2, 1e-6), 0.0).astype(np.float32)
+        object.__setattr__(self, "_w", w)
+        object.__setattr__(self, "_en", en)
+        object.__setattr__(self, "_inv_e2", inv_e2)
+        object.__setattr__(self, "_norm", np.sqrt(e2))
+
     @classmethod
     def fit(cls, frames: list[np.ndarray], background: np.ndarray | None = None) -> "BackgroundModel":
         """The model of one camera from sample frames (uint8 [H, W, 3]) and its
@@ -136,28 +149,31 @@ class BackgroundModel:
         med = np.median(diffs, axis=0)
         sigma = np.maximum(_MAD_TO_SIGMA * np.median(np.abs(diffs - med), axis=0), _MIN_SIGMA)
         model = cls(colour, sigma.astype(np.float64), 1.0, 1.0, learnt)
-        cd, beta, _ = model.distortions(np.concatenate(stats_frames, axis=0))
+        cds, betas = [], []
+        for f in stats_frames:
+            cd, beta, _ = model.distortions(f)
+            cds.append(cd.ravel())
+            betas.append(beta.ravel())
+        cd, beta = np.concatenate(cds), np.concatenate(betas)
         cd_scale = max(float(np.median(cd)) / _CHI2_MEDIAN, 1.0)
         b_med = float(np.median(beta))
         b_scale = max(_MAD_TO_SIGMA * float(np.median(np.abs(beta - b_med))), 1.0)
         return cls(colour, sigma.astype(np.float64), cd_scale, b_scale, learnt)
 
     def distortions(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Chromaticity distortion CD and brightness change β (both in σ units)
-        and brightness distortion α of every pixel of ``image`` (which may be
-        several frames stacked along the rows)."""
-        I = np.asarray(image, dtype=np.float32)
-        reps = I.shape[0] // self.colour.shape[0]
-        E = self.colour if reps == 1 else np.tile(self.colour, (reps, 1, 1))
-        w = (1.0 / self.sigma).astype(np.float32)
-        In, En = I * w, E * w
-        e2 = np.einsum("ijc,ijc->ij", En, En)
-        norm = np.sqrt(e2)
-        # Black background pixels: no brightness to scale; α = 1 leaves CD = |I|.
-        safe = np.where(e2 > 1e-6, e2, 1.0)
-        alpha = np.where(e2 > 1e-6, np.einsum("ijc,ijc->ij", In, En) / safe, 1.0)
-        cd = np.linalg.norm(In - alpha[..., None] * En, axis=2)
-        beta = (alpha - 1.0) * norm
+        """Chromaticity distortion CD and brightness change β = (α − 1)|E| (both
+        in σ units) and brightness distortion α of every pixel of ``image``."""
+        img = np.asarray(image)
+        w, en = self._w, self._en  # type: ignore[attr-defined]
+        i0 = img[:, :, 0] * w[0]
+        i1 = img[:, :, 1] * w[1]
+        i2 = img[:, :, 2] * w[2]
+        dot = i0 * en[0] + i1 * en[1] + i2 * en[2]
+        alpha = dot * self._inv_e2  # type: ignore[attr-defined]
+        # |I − αE|² = |I|² − α (I·E) at the best α.
+        cd2 = i0 * i0 + i1 * i1 + i2 * i2 - alpha * dot
+        cd = np.sqrt(np.maximum(cd2, 0.0, out=cd2), out=cd2)
+        beta = (alpha - 1.0) * self._norm  # type: ignore[attr-defined]
         return cd, beta, alpha
 
 
