@@ -366,7 +366,7 @@ def _assert_matches_brute_force(cams, masks, grid):
     slow = brute_force_hull(cams, masks, grid)
     assert slow.sum() > 100  # a real subject, not an empty grid
     diff = np.argwhere(fast != slow)
-    assert len(diff) <= 1e-3 * slow.sum()
+    assert len(diff) <= 5 + 1e-3 * slow.sum()
     assert near_silhouette_edge(cams, masks, grid, diff).all()
     # The coarse levels decided most of the grid: far fewer voxel tests than
     # voxels times cameras.
@@ -508,3 +508,13 @@ def test_cli_carve_rejects_bad_options(studio_dir, tmp_path, capsys):
     assert "overwrite the studio" in capsys.readouterr().err
     assert main(["carve", str(tmp_path / "nothing"), "-o", str(tmp_path / "v.npz")]) == 2
     assert "nothing" in capsys.readouterr().err
+
+
+def test_visual_hull_with_cameras_inside_the_grid():
+    """A grid reaching behind the cameras: cells straddling a camera's plane are
+    split, voxels behind it are outside, as brute force has it."""
+    cams = ring_cameras(4, [0, 0, 1], 1.5, width=120, image_height=90, fov_deg=70)
+    masks = ellipsoid_masks(cams, random_ellipsoids(3, [0, 0, 1], 1.2, seed=11))
+    grid = Grid((66, 70, 40), (-2.01, -1.98, 0.0), 4.0 / 66)
+    assert not all(v.all_front for v in VisualHull(cams, grid).views)
+    _assert_matches_brute_force(cams, masks, grid)

@@ -68,7 +68,7 @@ def _complete(path: Path, data: np.ndarray) -> bool:
     """Whether a PNG or JPEG file ends with its format's end marker (decoders
     return the decoded part of a truncated file with only a warning)."""
     suffix = path.suffix.lower()
-    tail = data[-16:].tobytes()
+    tail = data[-4096:].tobytes()  # some writers pad after the end marker
     if suffix == ".png" or data[:8].tobytes() == b"\x89PNG\r\n\x1a\n":
         return b"IEND" in tail
     if suffix in (".jpg", ".jpeg") or data[:2].tobytes() == b"\xff\xd8":

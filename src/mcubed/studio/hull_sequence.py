@@ -162,7 +162,7 @@ class StudioCarver:
         frames = [int(t) for t in sample_indices(st.n_frames, self.options.bounds_frames)]
         masks = [self.masks(t) for t in frames]
         lo, hi = common_view_box(st.cameras)
-        for step in range(2):
+        for _ in range(2):  # the common view, then around what it found
             grid = _box_grid(lo, hi, _SEARCH_RESOLUTION, st.fps, st.up)
             hull = VisualHull(st.cameras, grid)
             occupied = np.zeros(grid.shape, dtype=bool)
