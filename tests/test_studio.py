@@ -518,3 +518,10 @@ def test_visual_hull_with_cameras_inside_the_grid():
     grid = Grid((66, 70, 40), (-2.01, -1.98, 0.0), 4.0 / 66)
     assert not all(v.all_front for v in VisualHull(cams, grid).views)
     _assert_matches_brute_force(cams, masks, grid)
+
+
+def test_cli_run_goes_from_images_to_bvh(studio_dir, tmp_path):
+    out = tmp_path / "result"
+    assert main(["run", str(studio_dir[0]), "--out", str(out), "--resolution", "40", "-q"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["ellipsoids.npz", "motion.npz", "skeleton.bvh"]
+    assert (out / "skeleton.bvh").read_text().startswith("HIERARCHY")
