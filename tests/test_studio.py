@@ -363,6 +363,7 @@ def test_silhouette_with_learnt_background():
 def _assert_matches_brute_force(cams, masks, grid):
     hull = VisualHull(cams, grid)
     fast = hull.carve(masks)
+    np.testing.assert_array_equal(VisualHull(cams, grid, workers=3).carve(masks), fast)
     slow = brute_force_hull(cams, masks, grid)
     assert slow.sum() > 100  # a real subject, not an empty grid
     diff = np.argwhere(fast != slow)

@@ -25,6 +25,7 @@ lattice (exact to second order of the distortion across a cell).
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -151,9 +152,14 @@ class VisualHull:
     top_cell : int, optional
         Edge of the coarsest cells in voxels, a power of two (default: the one
         that cuts the longest axis into 8 to 16 cells).
+    workers : int
+        Threads sharing the top cells (default 1: on this project's shared
+        2-core machine 2 threads measured no faster); the result does not
+        depend on it.
     """
 
-    def __init__(self, cameras: list[Camera], grid: Grid, top_cell: int | None = None):
+    def __init__(self, cameras: list[Camera], grid: Grid, top_cell: int | None = None,
+                 workers: int = 1):
         if not cameras or len(cameras) > 64:
             raise ValueError(f"1 to 64 cameras, not {len(cameras)}")
         self.cameras = list(cameras)
@@ -165,6 +171,7 @@ class VisualHull:
             raise ValueError(f"top_cell must be a power of two of at least 2, not {top_cell}")
         self.top_cell = top_cell
         self.views = [_View(c, grid) for c in self.cameras]
+        self.workers = max(1, int(workers))
         self.last_stats: dict[str, int] = {}
 
     def _ends(self, cells: np.ndarray, s: int) -> np.ndarray:
@@ -185,15 +192,33 @@ class VisualHull:
             if m.shape != (v.height, v.width):
                 raise ValueError(f"mask of camera {v.camera.name!r} is {m.shape[::-1]}, "
                                  f"not {v.width}×{v.height}")
+        # Summed-area tables, one row and column of zeros in front: (H + 1, W + 1);
+        # and the masks with a border of one outside pixel, for the voxel tests.
+        sats = [cv2.integral(m.view(np.uint8)) for m in masks]
+        padded = [np.pad(m, 1) for m in masks]
+        top = np.indices(-(-np.array(self.shape) // self.top_cell)).reshape(3, -1).T.astype(np.intp)
+        # The top cells are independent: dealt round the workers (NumPy releases
+        # the GIL in its loops), the union does not depend on how they are dealt.
+        n = min(self.workers, len(top))
+        if n > 1:
+            with ThreadPoolExecutor(n) as pool:
+                parts = list(pool.map(lambda i: self._descend(top[i::n], sats, padded), range(n)))
+        else:
+            parts = [self._descend(top, sats, padded)]
+        self.last_stats = {k: sum(p[2][k] for p in parts) for k in parts[0][2]}
+        full_levels = [lv for p in parts for lv in p[0]]
+        voxels = np.concatenate([p[1] for p in parts])
+        return self._assemble(full_levels, voxels)
+
+    def _descend(self, cells: np.ndarray, sats, padded):
+        """Coarse to fine from top cells: (cells wholly inside per level, inside
+        voxels [n, 3], counts)."""
         shape = np.array(self.shape)
         s = self.top_cell
-        cells = np.indices(-(-shape // s)).reshape(3, -1).T.astype(np.intp)
         # Bit v set: camera v has not yet seen the whole cell inside its silhouette.
         pending = np.full(len(cells), (1 << len(self.views)) - 1, dtype=np.uint64)
         full_levels: list[tuple[int, np.ndarray]] = []
         stats = {"cells_tested": 0, "voxels_tested": 0}
-        # Summed-area tables, one row and column of zeros in front: (H + 1, W + 1).
-        sats = [cv2.integral(m.view(np.uint8)) for m in masks]
         while s > 2 and len(cells):
             ends = self._ends(cells, s)
             alive = np.ones(len(cells), dtype=bool)
@@ -225,7 +250,6 @@ class VisualHull:
         ends = self._ends(cells, 2)
         voxel_ijk = np.stack([(ends[a, 0] + _CORNERS[:, a, None]) for a in range(3)], axis=-1)
         voxel_alive = np.all(voxel_ijk < shape, axis=2)  # [8, n]
-        padded = [np.pad(m, 1) for m in masks]
         for v, (view, mask) in enumerate(zip(self.views, padded)):
             bit = np.uint64(1 << v)
             idx = np.flatnonzero(((pending & bit) != 0) & voxel_alive.any(axis=0))
@@ -234,8 +258,7 @@ class VisualHull:
             stats["voxels_tested"] += 8 * len(idx)
             u, w, z = view.corners(ends[:, :, idx])
             voxel_alive[:, idx] &= view.lookup(u, w, z, mask)
-        self.last_stats = stats
-        return self._assemble(full_levels, voxel_ijk[voxel_alive])
+        return full_levels, voxel_ijk[voxel_alive], stats
 
     def _classify(self, view: _View, sat: np.ndarray, ends: np.ndarray):
         """(inside, outside) for cells in one camera, from its summed-area table."""
