@@ -1,4 +1,4 @@
-"""The ``mcubed`` command line: ``run``, ``demo`` and ``evaluate``.
+"""The ``mcubed`` command line: ``run``, ``convert``, ``carve``, ``demo`` and ``evaluate``.
 
 Every error caused by the input or the options (`mcubed.errors.McubedError`,
 including bad option values) is printed as one line ``mcubed: error: ...`` on
@@ -128,6 +128,7 @@ examples:
   mcubed run horse.npz --out result/ --voxel-size 0.02   # mesh sequence, voxelised
   mcubed run stacks/ --out result/                # grid.json + per-frame slice images
   mcubed run frames/ --out result/ --dask tcp://head:8786  # per-frame stages on a cluster
+  mcubed run studio/ --out result/ --resolution 128  # camera images, carved (mcubed carve --help)
 
 INPUT is an .npz with occupancy [T, X, Y, Z] (bool or integer), origin [3],
 voxel_size and optional fps and up, or a folder of per-frame .npy volumes with a
