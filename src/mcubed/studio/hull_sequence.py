@@ -24,7 +24,7 @@ from ..errors import InputError, McubedError, ParameterError
 from ..volumes import DEFAULT_FPS, Grid, VolumeSequence, make_grid
 from .cameras import Camera
 from .dataset import Studio, open_studio
-from .silhouettes import BackgroundModel, SilhouetteOptions, sample_indices, silhouette
+from .silhouettes import STATS_FRAMES, BackgroundModel, SilhouetteOptions, sample_indices, silhouette
 from .visual_hull import VisualHull
 
 __all__ = ["CarveOptions", "StudioCarver", "common_view_box", "parse_grid", "studio_volumes"]
@@ -136,11 +136,12 @@ class StudioCarver:
 
     def _fit_models(self) -> list[BackgroundModel]:
         st = self.studio
-        frames = sample_indices(st.n_frames, self.options.silhouettes.sample_frames)
         models = []
         for i in range(len(st.cameras)):
             background = st.background(i)
-            sample = [st.image(i, int(t)) for t in frames]
+            # A background image needs frames only for the noise statistics.
+            count = self.options.silhouettes.sample_frames if background is None else STATS_FRAMES
+            sample = [st.image(i, int(t)) for t in sample_indices(st.n_frames, count)]
             models.append(BackgroundModel.fit(sample, background))
         return models
 

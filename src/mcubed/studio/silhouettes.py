@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "STATS_FRAMES",
     "BackgroundModel",
     "SilhouetteOptions",
     "clean_mask",
@@ -53,7 +54,7 @@ _MAD_TO_SIGMA = 1.4826
 #: Smallest noise accepted, in grey levels: the quantisation of 8-bit images.
 _MIN_SIGMA = 0.5
 #: Frames (of the sample) the noise statistics are taken over.
-_STATS_FRAMES = 4
+STATS_FRAMES = 4
 
 
 @dataclass(frozen=True)
@@ -144,7 +145,7 @@ class BackgroundModel:
         learnt = background is None
         colour = learn_background(frames) if learnt else np.asarray(background, dtype=np.float32)
         # Noise statistics from a few of the frames: bounded memory, and enough pixels.
-        stats_frames = [frames[i] for i in sample_indices(len(frames), _STATS_FRAMES)]
+        stats_frames = [frames[i] for i in sample_indices(len(frames), STATS_FRAMES)]
         diffs = np.stack([np.asarray(f, np.float32) - colour for f in stats_frames]).reshape(-1, 3)
         med = np.median(diffs, axis=0)
         sigma = np.maximum(_MAD_TO_SIGMA * np.median(np.abs(diffs - med), axis=0), _MIN_SIGMA)
