@@ -526,3 +526,39 @@ def test_cli_run_goes_from_images_to_bvh(studio_dir, tmp_path):
     assert main(["run", str(studio_dir[0]), "--out", str(out), "--resolution", "40", "-q"]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["ellipsoids.npz", "motion.npz", "skeleton.bvh"]
     assert (out / "skeleton.bvh").read_text().startswith("HIERARCHY")
+
+
+def test_stereo_studio_with_jpeg_frames(studio_dir, tmp_path):
+    """calibration.yml in the stereo_calib layout: the two cameras take the names of
+    the two image folders, and their image size from the JPEG frames."""
+    root, cams, _ = studio_dir
+    st0 = open_studio(root)
+    new = tmp_path / "stereo"
+    left, right = cams[0], cams[1]
+    # World frame of camera 1: pose of camera 2 relative to camera 1.
+    R = right.R @ left.R.T
+    T = right.t - R @ left.t
+    new.mkdir()
+    fs = cv2.FileStorage(str(new / "calibration.yml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("M1", left.K)
+    fs.write("D1", np.zeros((1, 5)))
+    fs.write("M2", right.K)
+    fs.write("D2", np.zeros((1, 5)))
+    fs.write("R", R)
+    fs.write("T", T.reshape(3, 1))
+    fs.release()
+    for i, name in enumerate(("a_left", "b_right")):
+        folder = new / "images" / name
+        folder.mkdir(parents=True)
+        for t in range(st0.n_frames):
+            cv2.imwrite(str(folder / f"{t:06d}.jpg"), np.ascontiguousarray(st0.image(i, t)[:, :, ::-1]))
+    st = open_studio(new)
+    assert st.names == ["a_left", "b_right"] and st.n_frames == 3
+    assert (st.cameras[1].width, st.cameras[1].height) == (160, 120)
+    np.testing.assert_allclose(st.cameras[0].R, np.eye(3))
+    np.testing.assert_allclose(st.cameras[1].R, R, atol=1e-12)
+    # Camera 2 sees a world point as in the original studio, once the point is
+    # written in camera 1's frame.
+    p = np.array([0.1, 0.2, 1.0])
+    np.testing.assert_allclose(st.cameras[1].project(left.to_camera(p))[0], right.project(p)[0])
+    assert np.abs(st.image(1, 2).astype(int) - st0.image(1, 2).astype(int)).mean() < 4
