@@ -293,6 +293,14 @@ def test_video_frames_and_calibration_folder(studio_dir, tmp_path):
     for t in (2, 0, 1):
         diff = np.abs(st.image(3, t).astype(int) - st0.image(3, t).astype(int))
         assert diff.mean() < 4
+    # A truncated video: its header still counts 3 frames, the last cannot be read.
+    video = new / "images" / f"{cams[4].name}.avi"
+    data = video.read_bytes()
+    video.write_bytes(data[: int(0.8 * len(data))])
+    st = open_studio(new)
+    with pytest.raises(InputError, match="cannot read frame 2 of 3") as exc:
+        st.image(4, 2)
+    assert str(exc.value).startswith(str(video))
 
 
 # --------------------------------------------------------------------------- silhouettes

@@ -21,6 +21,7 @@ demand, so sequences longer than memory can be processed.
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -129,6 +130,9 @@ class VideoFile(FrameSource):
     def __post_init__(self):
         import cv2
 
+        # FFmpeg logs damaged streams itself; mcubed reports them in its own one line
+        # (read when the first capture opens; a value set by the user is kept).
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
         cap = cv2.VideoCapture(str(self.source))
         if not cap.isOpened():
             raise InputError(self.source, "not a readable video file")
