@@ -501,12 +501,27 @@ def test_cli_carve_fixed_grid_to_folder_and_user_masks(studio_dir, tmp_path):
     assert seq.frame(0).any()
 
 
-def test_studio_volumes_are_deterministic(studio_dir):
+def test_studio_volumes_are_deterministic_and_carved_once(studio_dir, monkeypatch):
+    import pickle
+
+    from mcubed.studio.hull_sequence import StudioCarver
+
     root = studio_dir[0]
     a = studio_volumes(root, CarveOptions(resolution=32))
     b = studio_volumes(root, CarveOptions(resolution=32))
     assert a.grid == b.grid
     np.testing.assert_array_equal(a.frame(1), b.frame(1))
+    calls = []
+    carve = StudioCarver.carve
+    monkeypatch.setattr(StudioCarver, "carve", lambda self, t, masks=None: calls.append(t)
+                        or carve(self, t, masks))
+    first = a.frame(2)
+    again = a.frame(2)  # from the bit-packed copy on disk
+    assert calls == [2] and again.dtype == bool
+    np.testing.assert_array_equal(first, again)
+    # A copy in another process carves for itself, the same voxels.
+    copy = pickle.loads(pickle.dumps(a._reader))
+    np.testing.assert_array_equal(copy(2), first)
 
 
 def test_cli_carve_rejects_bad_options(studio_dir, tmp_path, capsys):

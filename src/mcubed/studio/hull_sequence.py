@@ -3,7 +3,8 @@
 `studio_volumes` opens a studio (`mcubed.studio.dataset`), learns each camera's
 background model once, chooses one grid for the whole sequence (or takes the
 caller's) and returns a `VolumeSequence` whose frames are carved on demand,
-frame by frame, so that long sequences stream in bounded memory.
+frame by frame, so that long sequences stream in bounded memory; `write_carved`
+writes them all.
 
 The grid, when not given, is found in three carvings of a sample of frames:
 a coarse cube around the point nearest to every camera's optical axis (as big
@@ -15,6 +16,9 @@ image are carved, so the box never leaves the cameras' common view.
 
 from __future__ import annotations
 
+import math
+import os
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,7 +31,8 @@ from .dataset import Studio, open_studio
 from .silhouettes import STATS_FRAMES, BackgroundModel, SilhouetteOptions, sample_indices, silhouette
 from .visual_hull import VisualHull
 
-__all__ = ["CarveOptions", "StudioCarver", "common_view_box", "parse_grid", "studio_volumes"]
+__all__ = ["CarveOptions", "CarvedFrames", "StudioCarver", "common_view_box", "parse_grid",
+           "studio_volumes", "write_carved"]
 
 #: Voxels along the longest axis of the two coarse carvings that find the subject.
 _SEARCH_RESOLUTION = 64
@@ -180,8 +185,44 @@ class StudioCarver:
         return _box_grid(lo - pad, hi + pad, self.options.resolution, st.fps, st.up)
 
 
+class CarvedFrames:
+    """The frame reader of a studio's `VolumeSequence`: frame ``t`` is carved the
+    first time it is asked for and kept, bit-packed (an eighth of a byte per
+    voxel), in a temporary folder on disk for the pipeline's later passes, so
+    that memory stays bounded and no frame is carved twice. The folder goes
+    when the reader does (or at exit); a copy sent to another process (dask)
+    carves for itself.
+    """
+
+    def __init__(self, carver: StudioCarver):
+        self.carver = carver
+        self._tmp: tempfile.TemporaryDirectory | None = None
+
+    def __call__(self, t: int) -> np.ndarray:
+        grid = self.carver.grid
+        assert grid is not None
+        if self._tmp is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="mcubed-carved-")
+        path = Path(self._tmp.name) / f"{t:06d}.npy"
+        if path.is_file():
+            bits = np.load(path, allow_pickle=False)
+            return np.unpackbits(bits, count=math.prod(grid.shape)).reshape(grid.shape).view(bool)
+        vol = self.carver.carve(t)
+        partial = path.with_suffix(".partial")
+        with open(partial, "wb") as fh:  # renamed when complete: an interrupt leaves no half frame
+            np.save(fh, np.packbits(vol))
+        os.replace(partial, path)
+        return vol
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_tmp"] = None
+        return state
+
+
 def studio_volumes(path: str | Path | Studio, options: CarveOptions | None = None) -> VolumeSequence:
-    """A studio's visual hulls as a `VolumeSequence`, carved frame by frame on demand.
+    """A studio's visual hulls as a `VolumeSequence`, each frame carved once, when
+    first asked for (see `CarvedFrames`).
 
     Raises
     ------
@@ -191,7 +232,7 @@ def studio_volumes(path: str | Path | Studio, options: CarveOptions | None = Non
     studio = path if isinstance(path, Studio) else open_studio(path)
     carver = StudioCarver(studio, options or CarveOptions())
     assert carver.grid is not None
-    return VolumeSequence.from_reader(carver.carve, studio.n_frames, carver.grid, studio.root)
+    return VolumeSequence.from_reader(CarvedFrames(carver), studio.n_frames, carver.grid, studio.root)
 
 
 def write_carved(studio: Studio, out: str | Path, options: CarveOptions | None = None,
