@@ -6,11 +6,11 @@ caller's) and returns a `VolumeSequence` whose frames are carved on demand,
 frame by frame, so that long sequences stream in bounded memory; `write_carved`
 writes them all.
 
-The grid, when not given, is found in three carvings of a sample of frames:
-a coarse cube around the point nearest to every camera's optical axis (as big
-as the camera ring, so it holds the common view), then a finer one around
-what the first found, and the grid of ``resolution`` voxels along the longest
-axis around what the second found, with a margin. Voxels outside any camera's
+The grid, when not given, is found by two coarse carvings of a sample of
+frames: a 64³ cube around the point nearest to every camera's optical axis (as
+big as the camera ring, so it holds the common view), then a 64³ grid around
+what the first found; the grid of ``resolution`` voxels along the longest axis
+is laid around what the second found, with a margin. Voxels outside any camera's
 image are carved, so the box never leaves the cameras' common view.
 """
 
