@@ -585,3 +585,40 @@ def test_stereo_studio_with_jpeg_frames(studio_dir, tmp_path):
     p = np.array([0.1, 0.2, 1.0])
     np.testing.assert_allclose(st.cameras[1].project(left.to_camera(p))[0], right.project(p)[0])
     assert np.abs(st.image(1, 2).astype(int) - st0.image(1, 2).astype(int)).mean() < 4
+
+
+def test_damaged_studios_fail_cleanly(studio_dir, tmp_path):
+    """Random damage to the calibration, a frame or a background: opening and
+    carving the studio either works or raises InputError, nothing else."""
+    import shutil
+
+    root = studio_dir[0]
+    rng = np.random.default_rng(0)
+    files = [root / "cameras.json", root / "images" / "cam01" / "000001.png",
+             root / "background" / "cam02.png"]
+    outcomes = set()
+    for case in range(18):
+        work = tmp_path / f"case{case}"
+        shutil.copytree(root, work)
+        target = work / files[case % len(files)].relative_to(root)
+        data = bytearray(target.read_bytes())
+        kind = rng.integers(3)
+        if kind == 0:  # truncated
+            data = data[: int(rng.integers(0, len(data)))]
+        elif kind == 1:  # bytes overwritten
+            at = rng.integers(0, len(data), 4)
+            data[at[0]:at[0] + 8] = rng.integers(0, 256, 8, dtype=np.uint8).tobytes()
+        else:  # bytes inserted
+            at = int(rng.integers(0, len(data)))
+            data[at:at] = rng.integers(0, 256, 5, dtype=np.uint8).tobytes()
+        target.write_bytes(bytes(data))
+        try:
+            seq = studio_volumes(work, CarveOptions(resolution=16))
+            for t in range(seq.n_frames):
+                seq.frame(t)
+            outcomes.add("read")
+        except InputError as exc:
+            assert str(exc).startswith(str(work)), exc
+            outcomes.add("refused")
+        shutil.rmtree(work)
+    assert "refused" in outcomes
