@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mcubed.bvh import forward_kinematics, read_bvh
+from mcubed.bvh import bvh_axes, forward_kinematics, read_bvh
 from mcubed.evaluate import evaluate
 from mcubed.export import write_result
 from mcubed.pipeline import Parameters, run
@@ -184,8 +184,11 @@ def test_bvh_round_trip_reproduces_joint_positions(any_run):
     assert motion.frame_time == pytest.approx(1.0 / fps, rel=1e-5)
     assert sorted(motion.skeleton.names) == sorted(names)
     order = [motion.skeleton.names.index(n) for n in names]
-    err = np.linalg.norm(pos[:, order] - expected, axis=-1) / r.volumes.grid.voxel_size
+    world = pos[:, order] @ bvh_axes(int(r.volumes.grid.up))  # the file is Y up
+    err = np.linalg.norm(world - expected, axis=-1) / r.volumes.grid.voxel_size
     assert err.max() < 0.1
+    # Upright in the file: the subject's up is the file's +Y.
+    assert np.ptp(pos[0, :, 1]) == pytest.approx(np.ptp(expected[0, :, int(r.volumes.grid.up)]))
 
 
 def test_results_are_deterministic(tmp_path):

@@ -30,6 +30,7 @@ from .output import atomic_file
 __all__ = [
     "BvhMotion",
     "BvhSkeleton",
+    "bvh_axes",
     "end_site_positions",
     "euler_to_matrix",
     "forward_kinematics",
@@ -254,6 +255,31 @@ def unwrap_euler(angles_deg, flip_branches: bool = False) -> np.ndarray:
                 best, best_d = shifted, d
         out[t] = best
     return out
+
+
+def bvh_axes(up: int) -> np.ndarray:
+    """The rotation from world axes to BVH's (and glTF's) Y-up axes.
+
+    BVH readers take +Y as up (three.js's ``BVHLoader``; Blender's importer
+    turns the file's Y into its own Z and the file's -Z into its -Y). With
+    ``A = bvh_axes(up)``, a world point ``p`` is ``A @ p`` in the file and a world
+    rotation ``R`` is ``A @ R @ A.T``. For ``up = 2`` (Z up) ``A`` maps
+    ``(x, y, z)`` to ``(x, z, -y)``, which Blender's importer maps back to
+    ``(x, y, z)``; for ``up = 1`` it is the identity; for ``up = 0`` it maps to
+    ``(y, x, -z)``.
+
+    Returns
+    -------
+    ndarray [3, 3]
+        A proper rotation whose rows are the world directions of the file's X, Y, Z.
+    """
+    if up == 1:
+        return np.eye(3)
+    if up == 2:
+        return np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+    if up == 0:
+        return np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    raise ValueError(f"up must be 0, 1 or 2, got {up!r}")
 
 
 # --------------------------------------------------------------------------- kinematics

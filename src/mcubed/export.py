@@ -9,7 +9,7 @@
     order, -1 unassigned) and ``voxel_label_offsets`` [T + 1]; plus the grid
     (``origin``, ``voxel_size``, ``grid_shape``, ``fps``, ``up``),
     ``root_translation`` [T, 3] and ``joint_rotations`` [T, J, 3, 3] (each body's
-    rotation from the reference frame, the rotations the BVH encodes).
+    rotation from the reference frame, in world axes).
     Joint j is where body j hangs from its parent body, so J = B.
 ``DIR/ellipsoids.npz``
     The tracked ellipsoids that define the final bodies: ``parameters``
@@ -20,9 +20,11 @@
     ``pass{k}_t_split``, ``pass{k}_t_sp``, ``pass{k}_integrals``, plus the
     per-frame repairs of the first pass (``splits``, ``merges``, ``raw_counts``).
 ``DIR/skeleton.bvh``
-    Hierarchy from the skeleton, rest offsets from the reference frame, root
-    translation + ZXY joint rotations per frame, frame time 1 / fps. Its forward
-    kinematics reproduce ``joint_positions``.
+    Hierarchy from the skeleton, joints named by `mcubed.naming`, rest offsets
+    from the reference frame (frame 0), in BVH's Y-up axes (`mcubed.bvh.bvh_axes`),
+    root translation + ZXY joint rotations per frame, frame time 1 / fps. Its
+    forward kinematics, mapped back by ``bvh_axes(up).T``, reproduce
+    ``joint_positions``.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .bvh import BvhMotion, BvhSkeleton, matrix_to_euler, motion_from_transforms, unwrap_euler, write_bvh
+from .bvh import BvhMotion, BvhSkeleton, bvh_axes, matrix_to_euler, motion_from_transforms, unwrap_euler, write_bvh
 from .ellipsoid import rotation_to_quaternion
 from .matching import Paths
 from .output import atomic_directory, save_npz
@@ -94,8 +96,28 @@ def ellipsoid_arrays(result: Result) -> dict[str, np.ndarray]:
     return out
 
 
+def bvh_frame(result: Result) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Joint positions [T, J, 3] and body rotations [T, J, 3, 3] of the result in
+    the Y-up axes of BVH and glTF (`mcubed.bvh.bvh_axes`), and that map [3, 3].
+
+    A file position ``q`` is the world position ``A.T @ q``.
+    """
+    a = bvh_axes(result.grid.up)
+    pos = result.joint_positions @ a.T
+    rots = a @ result.motion.rotations @ a.T
+    return pos, rots, a
+
+
 def bvh_motion(result: Result) -> BvhMotion:
-    """The BVH of the result: rest pose = the reference frame.
+    """The BVH of the result.
+
+    Rest pose: the reference frame (frame 0), whose voxels define the bodies, the
+    labels and the mesh of ``subject.glb``; so the BVH's rest offsets, the glTF
+    bind pose and the mesh agree. Axes: BVH's Y up (`mcubed.bvh.bvh_axes`), so
+    the subject stands upright in the importers; positions stay in world units
+    (the voxel size times voxels). Root: OFFSET 0 and absolute position
+    channels, which three.js and Blender read alike. Rotation channels ``ZXY``
+    on every joint, frame time 1 / fps.
 
     With motion-derived joints the skeleton is rigid, so root translation plus
     the bodies' rotations reproduce every joint. The paper's per-frame joints move
@@ -104,17 +126,15 @@ def bvh_motion(result: Result) -> BvhMotion:
     """
     names = result.joint_names
     parents = result.joint_parents
-    rest = result.joint_positions[0]
+    pos, rots, _ = bvh_frame(result)
+    rest = pos[0]
     frame_time = 1.0 / result.grid.fps
-    motion = motion_from_transforms(names, parents, rest, result.joint_positions[:, 0],
-                                    result.motion.rotations, frame_time, order=ROTATION_ORDER)
+    motion = motion_from_transforms(names, parents, rest, pos[:, 0], rots, frame_time, order=ROTATION_ORDER)
     if result.parameters.joints != "paper":
         return motion
     # Offsets that move with the paper's joints: the position channels hold, in
     # the parent's rotated frame, how far each joint is from its rest offset.
     sk = motion.skeleton
-    rots = result.motion.rotations
-    pos = result.joint_positions
     blocks = [pos[:, 0]]
     channels = [sk.channels[0]]
     for j in range(len(names)):

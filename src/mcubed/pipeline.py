@@ -52,6 +52,7 @@ from .matching import (
     predict,
     track_frame,
 )
+from .naming import body_names
 from .parallel import DaskEngine, Processes, Threads
 from .progress import progress
 from .refinement import RefineParameters, merge_and_prune, refine_bodies
@@ -649,7 +650,8 @@ def run(
     labels, offsets = label_voxels(volumes, reference, motion, show_progress, engine)
     timer.add("labelling", start)
 
-    names = body_names(skeleton, joints_vox[0], grid.up)
+    names = body_names(skeleton.parents, joints_vox[0], ref_occupied, ref_labels, grid.up,
+                       travel=joints_vox[-1, 0] - joints_vox[0, 0])
     return Result(
         grid=source.grid,
         working_grid=volumes.grid,
@@ -664,7 +666,8 @@ def run(
         voxel_labels=labels,
         voxel_label_offsets=offsets,
         body_names=names,
-        joint_names=[n if i == 0 else f"{n}_joint" for i, n in enumerate(names)],
+        # Joint b turns body b, so it carries the body's name (as BVH joints do).
+        joint_names=list(names),
         timings=timer.seconds,
         parameters=params,
     )
@@ -721,31 +724,3 @@ def label_voxels(volumes: WorkingVolumes, reference: ReferenceLabels, motion: Bo
     offsets[1:] = np.cumsum([len(p) for p in parts])
     out = np.concatenate(parts).astype(np.int16) if parts else np.zeros(0, np.int16)
     return out, offsets
-
-
-def body_names(skeleton: Skeleton, joints: np.ndarray, up: int) -> list[str]:
-    """Readable names: ``root``, then each chain leaving the root, named by where
-    it leaves it along the up axis (``upper``, ``lower`` or ``side``) and numbered,
-    with the depth along the chain: ``lower2_1`` is the first body of the second
-    lower chain. Branches within a chain get a letter suffix."""
-    n = len(skeleton.parents)
-    children: dict[int, list[int]] = {}
-    for b in range(n):
-        if skeleton.parents[b] >= 0:
-            children.setdefault(int(skeleton.parents[b]), []).append(b)
-    names = ["root"] + [""] * (n - 1)
-    extent = float(np.ptp(joints, axis=0).max()) or 1.0
-    counters: dict[str, int] = {}
-    for c in sorted(children.get(0, []), key=lambda b: tuple(np.round(joints[b], 3))):
-        rel = (joints[c, up] - joints[0, up]) / extent
-        kind = "upper" if rel > 0.15 else "lower" if rel < -0.15 else "side"
-        counters[kind] = counters.get(kind, 0) + 1
-        stack = [(c, f"{kind}{counters[kind]}", 1)]
-        while stack:
-            b, chain, depth = stack.pop()
-            names[b] = f"{chain}_{depth}"
-            kids = children.get(b, [])
-            for i, k in enumerate(kids):
-                branch = chain if len(kids) == 1 else f"{chain}{chr(ord('a') + i)}"
-                stack.append((k, branch, depth + 1))
-    return names
