@@ -37,7 +37,7 @@ class Run:
                                                          resolution=resolution)
         self.volumes = open_volumes(self.volumes_path)
         self.result = run(self.volumes, Parameters())
-        self.out = write_result(self.result, folder / "result")
+        self.out = write_result(self.result, folder / "result", volumes=self.volumes)
         self.ev = evaluate(self.out, self.gt_path)
         ev = self.ev
         print(f"\n{subject} {resolution}³ {frames} frames: bodies {self.result.n_bodies} "
@@ -107,7 +107,8 @@ def test_robot_arm_all_joints_found(robot_arm):
 
 def test_outputs_follow_the_contract(any_run):
     r = any_run
-    assert sorted(p.name for p in r.out.iterdir()) == ["ellipsoids.npz", "motion.npz", "skeleton.bvh"]
+    assert sorted(p.name for p in r.out.iterdir()) == ["ellipsoids.npz", "motion.npz", "skeleton.bvh",
+                                                       "subject.glb"]
     t = r.frames
     with np.load(r.out / "motion.npz") as m:
         names, parents = list(m["joint_names"]), m["joint_parents"]
@@ -196,6 +197,7 @@ def test_results_are_deterministic(tmp_path):
     volumes_path, _ = write_sequence(seq, tmp_path, resolution=48)
     outs = []
     for k in range(2):
-        outs.append(write_result(run(open_volumes(volumes_path)), tmp_path / f"run{k}"))
-    for name in ("motion.npz", "ellipsoids.npz", "skeleton.bvh"):
+        volumes = open_volumes(volumes_path)
+        outs.append(write_result(run(volumes), tmp_path / f"run{k}", volumes=volumes))
+    for name in ("motion.npz", "ellipsoids.npz", "skeleton.bvh", "subject.glb"):
         assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name

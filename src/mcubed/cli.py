@@ -32,7 +32,7 @@ PROG = "mcubed"
 STAGE_ORDER = ("surface", "split", "merge", "matching", "identification", "registration",
                "skeleton", "labelling")
 #: What a result folder written by `mcubed.export.write_result` holds.
-RESULT_FILES = frozenset({"motion.npz", "ellipsoids.npz", "skeleton.bvh"})
+RESULT_FILES = frozenset({"motion.npz", "ellipsoids.npz", "skeleton.bvh", "subject.glb"})
 #: What a demo subject folder holds.
 DEMO_FILES = frozenset({"volumes.npz", "ground_truth.npz", "evaluation.json", "result"})
 DEMO_DEFAULT_SUBJECTS = ("human", "robot_arm", "quadruped")
@@ -538,7 +538,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         result = run(volumes, params, show_progress=not args.quiet)
     run_seconds = time.perf_counter() - start
     start = time.perf_counter()
-    write_result(result, out_dir)
+    write_result(result, out_dir, volumes=volumes)
     write_seconds = time.perf_counter() - start
     summary = run_summary(result, input_path, out_dir, read_seconds, run_seconds, write_seconds)
     if args.json:
@@ -609,7 +609,7 @@ def demo_subject(name: str, out_dir: Path, resolution: int, frames: int, seed: i
         start = time.perf_counter()
         result = run(volumes, show_progress=show_progress)
         run_seconds = time.perf_counter() - start
-        write_result(result, tmp / "result")
+        write_result(result, tmp / "result", volumes=volumes)
         ev = evaluate(tmp / "result", gt_path)
         ev.result = str(out_dir / "result" / "motion.npz")
         ev.ground_truth = str(out_dir / "ground_truth.npz")

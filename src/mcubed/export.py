@@ -19,6 +19,10 @@
     under ``pass{k}_parameters``, ``pass{k}_body``, ``pass{k}_depth``,
     ``pass{k}_t_split``, ``pass{k}_t_sp``, ``pass{k}_integrals``, plus the
     per-frame repairs of the first pass (``splits``, ``merges``, ``raw_counts``).
+``DIR/subject.glb``
+    The subject's surface in the reference frame, skinned to the skeleton and
+    animated with its motion (glTF 2.0, `mcubed.gltf`); written when the input
+    volumes are passed to `write_result` (as ``mcubed run`` and ``demo`` do).
 ``DIR/skeleton.bvh``
     Hierarchy from the skeleton, joints named by `mcubed.naming`, rest offsets
     from the reference frame (frame 0), in BVH's Y-up axes (`mcubed.bvh.bvh_axes`),
@@ -151,12 +155,18 @@ def bvh_motion(result: Result) -> BvhMotion:
     return BvhMotion(skeleton=skeleton, frame_time=frame_time, values=np.concatenate(blocks, axis=1))
 
 
-def write_result(result: Result, out_dir: str | Path) -> Path:
+def write_result(result: Result, out_dir: str | Path, volumes=None) -> Path:
     """Write ``motion.npz``, ``ellipsoids.npz`` and ``skeleton.bvh`` into
-    ``out_dir``, atomically: the folder appears complete or not at all."""
+    ``out_dir``, and with the input ``volumes`` (a `VolumeSequence`, whose frame 0
+    is the reference frame) also ``subject.glb``; atomically: the folder appears
+    complete or not at all."""
+    from .gltf import result_glb
+
     out_dir = Path(out_dir)
     with atomic_directory(out_dir) as tmp:
         save_npz(tmp / "motion.npz", **motion_arrays(result))
         save_npz(tmp / "ellipsoids.npz", **ellipsoid_arrays(result))
         write_bvh(tmp / "skeleton.bvh", bvh_motion(result))
+        if volumes is not None:
+            result_glb(result, np.asarray(volumes.frame(0), dtype=bool), tmp / "subject.glb")
     return out_dir
