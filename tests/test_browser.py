@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 
 from mcubed.bvh import bvh_axes, forward_kinematics, read_bvh
-from mcubed.cli import main
 
 WEB = Path(__file__).resolve().parents[1] / "web"
 CHROMIUM = os.environ.get("CHROMIUM", "/usr/bin/chromium")
@@ -46,12 +45,9 @@ def _node(script: str, *args, timeout: float = 120.0) -> dict | list:
 
 
 @pytest.fixture(scope="module")
-def demo(tmp_path_factory):
-    """The demo's outputs for a short, small human."""
-    out = tmp_path_factory.mktemp("demo")
-    assert main(["demo", "--out", str(out), "--subjects", "human", "--resolution", "64", "--frames", "16",
-                 "--quiet"]) == 0
-    result = out / "human" / "result"
+def demo(small_demo):
+    """The demo's outputs for a short, small human (conftest.py)."""
+    result = small_demo / "result"
     with np.load(result / "motion.npz") as m:
         arrays = {k: m[k] for k in ("joint_names", "joint_positions", "fps", "up", "voxel_size")}
     return result, arrays
@@ -115,3 +111,34 @@ def test_three_gltf_loader_loads_and_plays_the_animation(demo):
     # ... and they move: some bone travels several voxels between two times.
     assert np.linalg.norm(pos[-1] - pos[0], axis=-1).max() > 3 * vs
     assert np.all(np.isfinite(out["skinnedVertex0"]))
+
+
+def test_report_page_renders_offline_and_its_timeline_moves_the_skeleton(demo, tmp_path):
+    import imageio.v3 as iio
+
+    if reason := _missing_browser():
+        pytest.skip(reason)
+    result, arrays = demo
+    shot = tmp_path / "viewer.png"
+    out = _node("browser.mjs", "page", result / "report" / "index.html", shot)
+    assert out["ok"], out  # no console error, no network request, no failed load
+    assert out["consoleErrors"] == []
+    t, j = arrays["joint_positions"].shape[:2]
+    assert out["frames"] == t and out["joints"] == j and out["images"] == 4
+    assert out["playing"] is False  # the Pause button paused it
+    assert out["first"]["frame"] == 0 and out["last"]["frame"] == t - 1
+    # The drawn joint follows the timeline, to where the result has it.
+    a = bvh_axes(int(arrays["up"]))
+    k = int(np.argmax(np.linalg.norm(arrays["joint_positions"] - arrays["joint_positions"][:1], axis=-1).max(0)))
+    vs = float(arrays["voxel_size"])
+    for key, frame in (("first", 0), ("last", t - 1)):
+        np.testing.assert_allclose(np.asarray(out[key]["joint"]) @ a, arrays["joint_positions"][frame, k],
+                                   atol=0.01 * vs)
+    assert np.linalg.norm(np.subtract(out["last"]["joint"], out["first"]["joint"])) > 2 * vs
+    # The canvas is not blank: many pixels differ from the background, in several colours.
+    image = iio.imread(shot)[..., :3].astype(int)
+    background = np.median(image.reshape(-1, 3), axis=0)
+    drawn = np.abs(image - background).sum(axis=-1) > 30
+    assert drawn.mean() > 0.02, drawn.mean()
+    assert image.std() > 10
+    assert len(np.unique(image[drawn] // 32, axis=0)) >= 4  # bodies in distinct colours

@@ -4,7 +4,9 @@
 //   node browser.mjs bvh FILE.bvh [TIME ...]   BVHLoader parses it; bone world positions at each TIME (s)
 //   node browser.mjs gltf FILE.glb [TIME ...]  GLTFLoader loads it, an AnimationMixer plays its clip;
 //                                              joint world positions at each TIME (s)
-//   node browser.mjs page FILE.html [OUT.png]  opens a page (the report), plays its timeline
+//   node browser.mjs page FILE.html [OUT.png]  opens a page (the report) from file:// with the
+//                                              network refused, pauses it and drags its timeline;
+//                                              a screenshot of its canvas to OUT.png
 //
 // Prints one JSON object on stdout: {ok, consoleErrors, ...what the page measured}.
 // Files are served from a local HTTP server on 127.0.0.1 (three.js from
@@ -13,7 +15,7 @@
 import { createServer } from 'node:http';
 import { readFile, writeFile } from 'node:fs/promises';
 import { dirname, basename, extname, join, resolve, normalize, sep } from 'node:path';
-import { fileURLToPath } from 'node:url';
+import { fileURLToPath, pathToFileURL } from 'node:url';
 import { chromium } from 'playwright-core';
 
 const here = dirname(fileURLToPath(import.meta.url));
@@ -123,17 +125,25 @@ try {
     }, { url: `/data/${basename(file)}`, times });
   } else {
     const shot = rest[0];
-    await page.goto(`${base}/data/${basename(file)}`);
+    // Offline: opened from file://, every http(s) request refused (and counted).
+    await page.route(/^https?:/, (route) => { consoleErrors.push(`network request: ${route.request().url()}`); route.abort(); });
+    await page.goto(pathToFileURL(resolve(file)).href);
     await page.waitForFunction(() => window.mcubedViewer && window.mcubedViewer.ready, null, { timeout: 30000 });
     out = await page.evaluate(async () => {
+      // Through the page's own controls: pause, then drag the timeline.
       const viewer = window.mcubedViewer;
-      const n = viewer.frameCount;
-      viewer.setFrame(0);
-      const first = viewer.jointPosition(viewer.frameCount > 1 ? viewer.movingJoint : 0);
-      viewer.setFrame(n - 1);
-      const last = viewer.jointPosition(viewer.frameCount > 1 ? viewer.movingJoint : 0);
-      viewer.setFrame(Math.floor(n / 2));
-      return { frames: n, joints: viewer.jointCount, first, last, slider: document.querySelector('#frame')?.value };
+      if (viewer.playing) document.querySelector('#play').click();
+      const slider = document.querySelector('#frame');
+      const at = (t) => {
+        slider.value = String(t);
+        slider.dispatchEvent(new Event('input'));
+        return { frame: viewer.frame, joint: viewer.jointPosition(viewer.movingJoint) };
+      };
+      const first = at(0);
+      const last = at(viewer.frameCount - 1);
+      at(Math.floor(viewer.frameCount / 2));
+      return { frames: viewer.frameCount, joints: viewer.jointCount, playing: viewer.playing,
+        first, last, title: document.title, images: document.images.length };
     });
     await page.waitForTimeout(300);
     if (shot) await page.locator('canvas').first().screenshot({ path: shot });

@@ -32,7 +32,7 @@ PROG = "mcubed"
 STAGE_ORDER = ("surface", "split", "merge", "matching", "identification", "registration",
                "skeleton", "labelling")
 #: What a result folder written by `mcubed.export.write_result` holds.
-RESULT_FILES = frozenset({"motion.npz", "ellipsoids.npz", "skeleton.bvh", "subject.glb"})
+RESULT_FILES = frozenset({"motion.npz", "ellipsoids.npz", "skeleton.bvh", "subject.glb", "run.json", "report"})
 #: What a demo subject folder holds.
 DEMO_FILES = frozenset({"volumes.npz", "ground_truth.npz", "evaluation.json", "result"})
 DEMO_DEFAULT_SUBJECTS = ("human", "robot_arm", "quadruped")
@@ -137,8 +137,9 @@ them), a grid.json beside per-frame folders of slice images (PNG/TIFF) or
 multi-page TIFFs, mesh sequences (.npz of vertices and faces, or a folder of per-frame
 .obj/.ply/.off/.stl/.glb) and point clouds (.npz of points and point_offsets, or
 a folder of per-frame .ply/.xyz), the last two voxelised (--voxel-size).
-DIR receives motion.npz, ellipsoids.npz and skeleton.bvh; it is written
-atomically (complete or not at all) and replaces an earlier result in DIR.
+DIR receives motion.npz, ellipsoids.npz, skeleton.bvh, subject.glb (skinned,
+animated glTF 2.0), run.json and report/index.html (see 'mcubed view DIR'); it
+is written atomically (complete or not at all) and replaces an earlier result.
 """
 
 _DEMO_EXAMPLES = """\
@@ -148,8 +149,8 @@ examples:
   mcubed demo --out /tmp/demo --json
 
 For each subject, DIR/<subject>/ receives volumes.npz (the input),
-ground_truth.npz, result/ (motion.npz, ellipsoids.npz, skeleton.bvh, as written
-by 'mcubed run') and evaluation.json (as printed by 'mcubed evaluate --json').
+ground_truth.npz, result/ (motion.npz, ellipsoids.npz, skeleton.bvh,
+subject.glb, run.json, report/, as written by 'mcubed run') and evaluation.json (as printed by 'mcubed evaluate --json').
 Each subject folder is written atomically.
 """
 
@@ -197,6 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("input", metavar="INPUT", help="volume sequence, volume files, meshes or point clouds")
     run.add_argument("--out", "-o", metavar="DIR", required=True, help="output folder")
     _add_output_flags(run)
+    _add_report_flag(run)
     _add_voxel_flags(run)
     fit = run.add_argument_group("step 1: ellipsoid fitting (split and merge stages)")
     fit.add_argument("--split-fraction", type=_fraction, metavar="F",
@@ -296,6 +298,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=_int_at_least(0), metavar="N", default=0,
                       help="varies the subjects' motion (default 0)")
     _add_output_flags(demo)
+    _add_report_flag(demo)
     demo.set_defaults(func=cmd_demo)
 
     # ---- evaluate
@@ -312,6 +315,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("ground_truth", metavar="GROUND_TRUTH", help="ground_truth.npz")
     ev.add_argument("--json", action="store_true", help="print the figures as JSON")
     ev.set_defaults(func=cmd_evaluate)
+    _add_report_commands(sub, common)
     return parser
 
 
@@ -538,7 +542,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         result = run(volumes, params, show_progress=not args.quiet)
     run_seconds = time.perf_counter() - start
     start = time.perf_counter()
-    write_result(result, out_dir, volumes=volumes)
+    write_result(result, out_dir, volumes=volumes, report=not args.no_report)
     write_seconds = time.perf_counter() - start
     summary = run_summary(result, input_path, out_dir, read_seconds, run_seconds, write_seconds)
     if args.json:
@@ -587,7 +591,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def demo_subject(name: str, out_dir: Path, resolution: int, frames: int, seed: int,
-                 show_progress: bool) -> dict:
+                 show_progress: bool, report: bool = True) -> dict:
     """Render, run, write and score one built-in subject into ``out_dir`` (atomically).
 
     Returns the figures of the demo summary (JSON-able).
@@ -609,7 +613,7 @@ def demo_subject(name: str, out_dir: Path, resolution: int, frames: int, seed: i
         start = time.perf_counter()
         result = run(volumes, show_progress=show_progress)
         run_seconds = time.perf_counter() - start
-        write_result(result, tmp / "result", volumes=volumes)
+        write_result(result, tmp / "result", volumes=volumes, report=report)
         ev = evaluate(tmp / "result", gt_path)
         ev.result = str(out_dir / "result" / "motion.npz")
         ev.ground_truth = str(out_dir / "ground_truth.npz")
@@ -666,7 +670,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         args.interrupt_note = (f"{out / name} was not written"
                                + (f"; finished subjects are in {out}" if rows else ""))
         row = demo_subject(name, out / name, args.resolution, args.frames, args.seed,
-                           show_progress=not args.quiet)
+                           show_progress=not args.quiet, report=not args.no_report)
         rows.append(row)
         if not quiet_text:
             print(format_demo_row(row), flush=True)
@@ -686,6 +690,109 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def _one_line(text: str) -> str:
     return " ".join(str(text).split()) or "(no message)"
+
+
+# --------------------------------------------------------------------------- report and view
+
+
+_REPORT_EXAMPLES = """\
+examples:
+  mcubed report result/                              # result/report/index.html
+  mcubed report out/demo/human/result --input out/demo/human/volumes.npz
+  mcubed view result/                                # then open the printed address
+
+The report is one self-contained HTML page (three.js embedded, no network): a
+3D viewer with a timeline (voxels, the ellipsoids of each stage coloured by
+body, the skeleton), the distance curves and rigidity integrals against T_sp,
+ellipsoids per frame through the repairs, bone lengths, time per stage and a
+summary table. 'mcubed run' and 'mcubed demo' write it unless --no-report.
+"""
+
+_VIEW_EXAMPLES = """\
+examples:
+  mcubed view result/                 # serves result/report/ on http://127.0.0.1:PORT/
+  mcubed view result/report --port 8000
+
+Serves the report on localhost only and prints its address; Ctrl-C stops it.
+"""
+
+
+def _add_report_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-report", action="store_true",
+                   help="do not write report/index.html (the HTML report) into the result")
+
+
+def _add_report_commands(sub, common) -> None:
+    rep = sub.add_parser(
+        "report", parents=[common], formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="write the HTML report of a result folder",
+        description=textwrap.fill(
+            "Write DIR/report/index.html, a self-contained offline page about the "
+            "result in DIR: 3D viewer with timeline, figures and summary."),
+        epilog=_REPORT_EXAMPLES,
+    )
+    rep.add_argument("result", metavar="DIR", help="a result folder written by 'mcubed run'")
+    rep.add_argument("--input", metavar="INPUT",
+                     help="the run's input, whose surface voxels the viewer draws (default: "
+                          "the input run.json records, if it is still there)")
+    rep.add_argument("--quiet", "-q", action="store_true", help="do not print the report's path")
+    _add_voxel_flags(rep)
+    rep.set_defaults(func=cmd_report)
+    view = sub.add_parser(
+        "view", parents=[common], formatter_class=argparse.RawDescriptionHelpFormatter,
+        help="serve a result's HTML report on localhost",
+        description="Serve DIR/report (or DIR, if it holds index.html) over HTTP on 127.0.0.1.",
+        epilog=_VIEW_EXAMPLES,
+    )
+    view.add_argument("result", metavar="DIR", help="a result folder, or its report folder")
+    view.add_argument("--port", type=_int_at_least(0, 65535), metavar="N", default=0,
+                      help="port to listen on (default: any free port)")
+    view.set_defaults(func=cmd_view)
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from .report import write_report
+
+    from .inputs import open_input
+    from .report.data import recorded_input
+
+    result_dir = Path(args.result)
+    source = Path(args.input) if args.input else recorded_input(result_dir)
+    volumes = open_input(source, _voxel_options(args)) if source is not None else None
+    out = write_report(result_dir, volumes)
+    if not args.quiet:
+        print(out / "index.html")
+    return 0
+
+
+def report_folder(path: Path) -> Path:
+    """The report folder of a result folder (or the folder itself if it is one)."""
+    from .errors import InputError
+
+    if (path / "index.html").is_file():
+        return path
+    if (path / "report" / "index.html").is_file():
+        return path / "report"
+    if not path.is_dir():
+        raise InputError(path, "no such folder")
+    raise InputError(path, "holds no report (index.html); write one with 'mcubed report DIR'")
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from .report import serve
+
+    folder = report_folder(Path(args.result))
+
+    def announce(url: str) -> None:
+        print(f"serving {folder} at {url} (Ctrl-C to stop)", flush=True)
+
+    try:
+        serve(folder, port=args.port, announce=announce)
+    except OSError as exc:
+        raise McubedError(f"port {args.port}: cannot listen ({exc.strerror or exc})") from None
+    except KeyboardInterrupt:
+        return 0
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:

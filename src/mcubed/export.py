@@ -23,6 +23,11 @@
     The subject's surface in the reference frame, skinned to the skeleton and
     animated with its motion (glTF 2.0, `mcubed.gltf`); written when the input
     volumes are passed to `write_result` (as ``mcubed run`` and ``demo`` do).
+``DIR/run.json``
+    Frames, body and joint names, the parameters used and the seconds per stage.
+``DIR/report/index.html``
+    A self-contained page about the result (`mcubed.report`); written with the
+    input volumes, like ``subject.glb``.
 ``DIR/skeleton.bvh``
     Hierarchy from the skeleton, joints named by `mcubed.naming`, rest offsets
     from the reference frame (frame 0), in BVH's Y-up axes (`mcubed.bvh.bvh_axes`),
@@ -33,6 +38,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +46,7 @@ import numpy as np
 from .bvh import BvhMotion, BvhSkeleton, bvh_axes, matrix_to_euler, motion_from_transforms, unwrap_euler, write_bvh
 from .ellipsoid import rotation_to_quaternion
 from .matching import Paths
-from .output import atomic_directory, save_npz
+from .output import atomic_directory, atomic_file, save_npz
 from .pipeline import Result
 
 ROTATION_ORDER = "ZXY"
@@ -155,11 +161,48 @@ def bvh_motion(result: Result) -> BvhMotion:
     return BvhMotion(skeleton=skeleton, frame_time=frame_time, values=np.concatenate(blocks, axis=1))
 
 
-def write_result(result: Result, out_dir: str | Path, volumes=None) -> Path:
-    """Write ``motion.npz``, ``ellipsoids.npz`` and ``skeleton.bvh`` into
-    ``out_dir``, and with the input ``volumes`` (a `VolumeSequence`, whose frame 0
-    is the reference frame) also ``subject.glb``; atomically: the folder appears
-    complete or not at all."""
+def run_info(result: Result, volumes=None, out_dir: Path | None = None) -> dict:
+    """The contents of ``run.json``: what the run used and how long it took, and
+    where its input was (absolute, and relative to ``out_dir``), for the report."""
+    import os
+    from dataclasses import asdict
+
+    source = getattr(volumes, "source", None)
+    where = {}
+    if source is not None:
+        where["input"] = str(Path(source).resolve())
+        if out_dir is not None:
+            where["input_relative"] = os.path.relpath(Path(source).resolve(), Path(out_dir).resolve())
+    return {
+        **where,
+        "frames": int(result.n_frames),
+        "bodies": list(result.body_names),
+        "joints": list(result.joint_names),
+        "parameters": asdict(result.parameters),
+        "timings": {k: float(v) for k, v in result.timings.items()},
+    }
+
+
+def write_result(result: Result, out_dir: str | Path, volumes=None, report: bool = True) -> Path:
+    """Write a result folder, atomically: it appears complete or not at all.
+
+    Parameters
+    ----------
+    result : Result
+    out_dir : path
+    volumes : VolumeSequence, optional
+        The run's input. Its frame 0 (the reference frame) gives the mesh of
+        ``subject.glb`` and its voxels the viewer of ``report/``; without it
+        those two are not written.
+    report : bool
+        Write ``report/index.html`` (needs ``volumes``).
+
+    Returns
+    -------
+    Path
+        ``out_dir``, holding ``motion.npz``, ``ellipsoids.npz``, ``skeleton.bvh``,
+        ``run.json`` and, with ``volumes``, ``subject.glb`` and ``report/``.
+    """
     from .gltf import result_glb
 
     out_dir = Path(out_dir)
@@ -167,6 +210,12 @@ def write_result(result: Result, out_dir: str | Path, volumes=None) -> Path:
         save_npz(tmp / "motion.npz", **motion_arrays(result))
         save_npz(tmp / "ellipsoids.npz", **ellipsoid_arrays(result))
         write_bvh(tmp / "skeleton.bvh", bvh_motion(result))
+        with atomic_file(tmp / "run.json") as f:
+            f.write_text(json.dumps(run_info(result, volumes, out_dir), indent=1) + "\n")
         if volumes is not None:
             result_glb(result, np.asarray(volumes.frame(0), dtype=bool), tmp / "subject.glb")
+            if report:
+                from .report import write_report
+
+                write_report(tmp, volumes, tmp / "report")
     return out_dir
