@@ -254,8 +254,8 @@ def test_run_writes_outputs_and_prints_summary(tmp_path, capsys, good_npz):
     rc = main(["run", str(good_npz), "--out", str(out)])
     captured = capsys.readouterr()
     assert rc == 0, captured.err
-    assert sorted(p.name for p in out.iterdir()) == ["ellipsoids.npz", "motion.npz", "skeleton.bvh",
-                                                     "subject.glb"]
+    assert sorted(p.name for p in out.iterdir()) == ["ellipsoids.npz", "motion.npz", "report", "run.json",
+                                                     "skeleton.bvh", "subject.glb"]
     text = captured.out
     assert f"{T} frames" in text
     assert "bodies" in text and "joints" in text and "(root)" in text
@@ -412,7 +412,7 @@ def test_demo_and_evaluate(tmp_path, capsys):
     assert sorted(p.name for p in sub.iterdir()) == [
         "evaluation.json", "ground_truth.npz", "result", "volumes.npz"]
     assert sorted(p.name for p in (sub / "result").iterdir()) == [
-        "ellipsoids.npz", "motion.npz", "skeleton.bvh", "subject.glb"]
+        "ellipsoids.npz", "motion.npz", "report", "run.json", "skeleton.bvh", "subject.glb"]
     line = next(ln for ln in captured.out.splitlines() if ln.startswith("robot_arm"))
     for word in ("bodies", "joints found", "key", "voxels", " m ", "segmentation F", "ms/frame"):
         assert word in line

@@ -323,7 +323,8 @@ def test_run_takes_a_nifti_sequence(tmp_path):
     nibabel.save(nibabel.Nifti1Image(np.moveaxis(occ.astype(np.uint8), 0, 3), affine),
                  str(tmp_path / "arm.nii.gz"))
     assert main(["run", str(tmp_path / "arm.nii.gz"), "--out", str(tmp_path / "out"), "-q"]) == 0
-    assert {p.name for p in (tmp_path / "out").iterdir()} == {"motion.npz", "ellipsoids.npz", "skeleton.bvh"}
+    assert {p.name for p in (tmp_path / "out").iterdir()} == {"motion.npz", "ellipsoids.npz", "skeleton.bvh",
+                                                           "subject.glb", "run.json", "report"}
 
 
 def test_fuzzed_inputs_give_clean_errors():

@@ -107,8 +107,8 @@ def test_robot_arm_all_joints_found(robot_arm):
 
 def test_outputs_follow_the_contract(any_run):
     r = any_run
-    assert sorted(p.name for p in r.out.iterdir()) == ["ellipsoids.npz", "motion.npz", "skeleton.bvh",
-                                                       "subject.glb"]
+    assert sorted(p.name for p in r.out.iterdir()) == ["ellipsoids.npz", "motion.npz", "report", "run.json",
+                                                       "skeleton.bvh", "subject.glb"]
     t = r.frames
     with np.load(r.out / "motion.npz") as m:
         names, parents = list(m["joint_names"]), m["joint_parents"]

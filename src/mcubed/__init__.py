@@ -1,5 +1,6 @@
 """mcubed: marker-free model reconstruction and motion tracking from 3D voxel data."""
 
+from .api import make_report, run
 from .errors import InputError, McubedError
 from .volumes import Grid, VolumeSequence, open_volumes, save_volumes
 
@@ -9,6 +10,8 @@ __all__ = [
     "Grid",
     "InputError",
     "McubedError",
+    "make_report",
+    "run",
     "VolumeSequence",
     "open_volumes",
     "save_volumes",
