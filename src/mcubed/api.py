@@ -64,7 +64,7 @@ def run(input, out=None, parameters=None, *, report: bool = True, show_progress:
     kwargs = {} if engine is None else {"engine": engine}
     result = run_pipeline(volumes, parameters or Parameters(), show_progress=show_progress, **kwargs)
     if out is not None:
-        write_result(result, out, volumes=volumes, report=report)
+        write_result(result, out, volumes=volumes, report=report, show_progress=show_progress)
     return result
 
 

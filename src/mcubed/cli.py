@@ -542,7 +542,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         result = run(volumes, params, show_progress=not args.quiet)
     run_seconds = time.perf_counter() - start
     start = time.perf_counter()
-    write_result(result, out_dir, volumes=volumes, report=not args.no_report)
+    write_result(result, out_dir, volumes=volumes, report=not args.no_report, show_progress=not args.quiet)
     write_seconds = time.perf_counter() - start
     summary = run_summary(result, input_path, out_dir, read_seconds, run_seconds, write_seconds)
     if args.json:
@@ -613,7 +613,7 @@ def demo_subject(name: str, out_dir: Path, resolution: int, frames: int, seed: i
         start = time.perf_counter()
         result = run(volumes, show_progress=show_progress)
         run_seconds = time.perf_counter() - start
-        write_result(result, tmp / "result", volumes=volumes, report=report)
+        write_result(result, tmp / "result", volumes=volumes, report=report, show_progress=show_progress)
         ev = evaluate(tmp / "result", gt_path)
         ev.result = str(out_dir / "result" / "motion.npz")
         ev.ground_truth = str(out_dir / "ground_truth.npz")
@@ -759,7 +759,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     result_dir = Path(args.result)
     source = Path(args.input) if args.input else recorded_input(result_dir)
     volumes = open_input(source, _voxel_options(args)) if source is not None else None
-    out = write_report(result_dir, volumes)
+    out = write_report(result_dir, volumes, show_progress=not args.quiet)
     if not args.quiet:
         print(out / "index.html")
     return 0

@@ -183,7 +183,8 @@ def run_info(result: Result, volumes=None, out_dir: Path | None = None) -> dict:
     }
 
 
-def write_result(result: Result, out_dir: str | Path, volumes=None, report: bool = True) -> Path:
+def write_result(result: Result, out_dir: str | Path, volumes=None, report: bool = True,
+                 show_progress: bool = False) -> Path:
     """Write a result folder, atomically: it appears complete or not at all.
 
     Parameters
@@ -196,6 +197,8 @@ def write_result(result: Result, out_dir: str | Path, volumes=None, report: bool
         those two are not written.
     report : bool
         Write ``report/index.html`` (needs ``volumes``).
+    show_progress : bool
+        A progress bar for the report's pass over the frames (stderr, a terminal).
 
     Returns
     -------
@@ -217,5 +220,5 @@ def write_result(result: Result, out_dir: str | Path, volumes=None, report: bool
             if report:
                 from .report import write_report
 
-                write_report(tmp, volumes, tmp / "report")
+                write_report(tmp, volumes, tmp / "report", show_progress=show_progress)
     return out_dir

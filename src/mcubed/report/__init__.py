@@ -124,14 +124,14 @@ table.summary td { padding: 2px 0; }
 """
 
 
-def render_report(data: ReportData, volumes=None, title: str | None = None) -> str:
+def render_report(data: ReportData, volumes=None, title: str | None = None, show_progress: bool = False) -> str:
     """The report page as one HTML string."""
     e = data.ellipsoids
     # Passes number their own bodies: enough colours for every numbering.
     n_colours = max([len(data.motion["joint_names"])]
                     + [int(np.max(e[k], initial=-1)) + 1 for k in e if k == "body" or k.endswith("_body")])
     palette = body_palette(n_colours)
-    payload = json.dumps(viewer_data(data, volumes, palette), separators=(",", ":")).replace("</", "<\\/")
+    payload = json.dumps(viewer_data(data, volumes, palette, show=show_progress), separators=(",", ":")).replace("</", "<\\/")
     where = data.folder.resolve()
     title = title or f"mcubed result: {where.parent.name + '/' if where.name == 'result' else ''}{where.name}"
     viewer = resources.files(__package__).joinpath("viewer.js").read_text(encoding="utf-8")
@@ -174,7 +174,8 @@ bodies (final) or those of each pass of steps 1–3.</p>
 """
 
 
-def write_report(result_dir: str | Path, volumes=None, out_dir: str | Path | None = None) -> Path:
+def write_report(result_dir: str | Path, volumes=None, out_dir: str | Path | None = None,
+                 show_progress: bool = False) -> Path:
     """Write ``report/index.html`` for a result folder, atomically.
 
     Parameters
@@ -185,6 +186,8 @@ def write_report(result_dir: str | Path, volumes=None, out_dir: str | Path | Non
         The result's input; its surface voxels are drawn in the viewer.
     out_dir : path, optional
         Where the report folder goes (default ``result_dir / "report"``).
+    show_progress : bool
+        A progress bar over the frames (their voxels) on stderr, when a terminal.
 
     Returns
     -------
@@ -193,7 +196,7 @@ def write_report(result_dir: str | Path, volumes=None, out_dir: str | Path | Non
     """
     data = load_report_data(result_dir)
     out_dir = Path(out_dir) if out_dir is not None else Path(result_dir) / "report"
-    page = render_report(data, volumes)
+    page = render_report(data, volumes, show_progress=show_progress)
     with atomic_directory(out_dir) as tmp:
         (tmp / "index.html").write_text(page, encoding="utf-8")
         (tmp / "LICENSE-three").write_text(_vendor("LICENSE-three"), encoding="utf-8")

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..bvh import bvh_axes
 from ..errors import InputError
+from ..progress import progress
 
 __all__ = ["ReportData", "load_report_data", "recorded_input", "viewer_data", "voxel_samples"]
 
@@ -109,7 +110,8 @@ def b64(array: np.ndarray, dtype) -> str:
     return base64.b64encode(np.ascontiguousarray(array, dtype=np.dtype(dtype).newbyteorder("<")).tobytes()).decode()
 
 
-def voxel_samples(volumes, labels: np.ndarray, offsets: np.ndarray, max_per_frame: int = MAX_VOXELS_PER_FRAME):
+def voxel_samples(volumes, labels: np.ndarray, offsets: np.ndarray, max_per_frame: int = MAX_VOXELS_PER_FRAME,
+                  show: bool = False):
     """Evenly spaced surface voxels of every frame with their bodies, frame by frame.
 
     Parameters
@@ -118,6 +120,9 @@ def voxel_samples(volumes, labels: np.ndarray, offsets: np.ndarray, max_per_fram
         The result's input.
     labels, offsets : ndarray
         ``voxel_labels`` and ``voxel_label_offsets`` of ``motion.npz``.
+    max_per_frame : int
+    show : bool
+        A progress bar on stderr (when it is a terminal).
 
     Returns
     -------
@@ -130,14 +135,17 @@ def voxel_samples(volumes, labels: np.ndarray, offsets: np.ndarray, max_per_fram
     from scipy import ndimage
 
     ijk, body, counts = [], [], []
-    for t in range(volumes.n_frames):
+    for t in progress(range(volumes.n_frames), "report", show):
         occ = np.asarray(volumes.frame(t), dtype=bool)
         idx = np.argwhere(occ)  # flatnonzero order, as the labels
         lab = labels[offsets[t]:offsets[t + 1]]
         if len(lab) != len(idx):
             raise InputError(volumes.frame_source(t), f"frame {t} has {len(idx)} occupied voxels but the result "
                                                        f"labels {len(lab)}: not this result's input")
-        surface = ~ndimage.binary_erosion(occ)[occ]
+        # Erode only the occupied box (padded by one empty voxel), not the grid.
+        lo, hi = idx.min(axis=0), idx.max(axis=0) + 1
+        crop = np.pad(occ[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]], 1)
+        surface = ~ndimage.binary_erosion(crop)[crop]  # same C order as idx
         pick = np.flatnonzero(surface)
         if len(pick) > max_per_frame:
             pick = pick[np.linspace(0, len(pick) - 1, max_per_frame).round().astype(int)]
@@ -157,7 +165,7 @@ def _file_quaternions(params: np.ndarray, axes: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(axes @ r @ axes.T).as_quat().reshape(params.shape[:-1] + (4,))
 
 
-def viewer_data(data: ReportData, volumes=None, palette: list[str] | None = None) -> dict:
+def viewer_data(data: ReportData, volumes=None, palette: list[str] | None = None, show: bool = False) -> dict:
     """The JSON the viewer reads (see ``viewer.js``)."""
     m, e, a = data.motion, data.ellipsoids, data.axes
     joints = m["joint_positions"] @ a.T
@@ -189,7 +197,7 @@ def viewer_data(data: ReportData, volumes=None, palette: list[str] | None = None
         "voxels": None,
     }
     if volumes is not None:
-        ijk, body, counts = voxel_samples(volumes, m["voxel_labels"], m["voxel_label_offsets"])
+        ijk, body, counts = voxel_samples(volumes, m["voxel_labels"], m["voxel_label_offsets"], show=show)
         # File position of voxel ijk: A (origin + s ijk) = (s A) ijk + A origin.
         linear = float(m["voxel_size"]) * a
         offset = a @ np.asarray(m["origin"], dtype=float)
