@@ -195,9 +195,19 @@ def viewer_data(data: ReportData, volumes=None, palette: list[str] | None = None
         "stages": out_stages,
         "palette": palette or [],
         "voxels": None,
+        # Where the subject faces (file axes), for the camera: +Z without voxels.
+        "forward": [0.0, 0.0, 1.0],
     }
     if volumes is not None:
+        from ..naming import body_axes
+
         ijk, body, counts = voxel_samples(volumes, m["voxel_labels"], m["voxel_label_offsets"], show=show)
+        first = np.asarray(m["origin"], dtype=float) + float(m["voxel_size"]) * ijk[: counts[0]]
+        root = first[body[: counts[0]] == 0]
+        if len(root) >= 3:
+            axes = body_axes(root, int(m["up"]), m["joint_positions"][-1, 0] - m["joint_positions"][0, 0],
+                             float(np.ptp(first, axis=0).max()))
+            out["forward"] = (a @ axes.forward).tolist()
         # File position of voxel ijk: A (origin + s ijk) = (s A) ijk + A origin.
         linear = float(m["voxel_size"]) * a
         offset = a @ np.asarray(m["origin"], dtype=float)

@@ -37,7 +37,11 @@ for (let i = 0; i < T * J; i++) box.expandByPoint(v.fromArray(joints, 3 * i));
 const centre = box.getCenter(new THREE.Vector3());
 const extent = Math.max(box.getSize(new THREE.Vector3()).length(), 20 * data.voxelSize);
 const camera = new THREE.PerspectiveCamera(40, wrap.clientWidth / wrap.clientHeight, extent / 100, extent * 100);
-camera.position.set(centre.x + 0.6 * extent, centre.y + 0.35 * extent, centre.z + 1.4 * extent);
+// In front of the subject, a little to its left and above (Y is up).
+const forward = new THREE.Vector3().fromArray(data.forward).setY(0).normalize();
+const left = new THREE.Vector3(0, 1, 0).cross(forward);
+camera.position.copy(centre).addScaledVector(forward, 1.4 * extent).addScaledVector(left, 0.5 * extent)
+  .add(new THREE.Vector3(0, 0.35 * extent, 0));
 const controls = new OrbitControls(camera, renderer.domElement);
 controls.target.copy(centre);
 controls.update();
