@@ -96,9 +96,11 @@ def test_figures_and_summary(demo):
 def test_report_command_finds_the_recorded_input_and_rewrites_atomically(demo, tmp_path, capsys):
     result = demo / "result"
     before = _page(result)
+    assert "<title>mcubed demo: human</title>" in before
     assert main(["report", str(result)]) == 0
     assert capsys.readouterr().out.strip() == str(result / "report" / "index.html")
     after = _page(result)
+    assert "<title>mcubed result: human/result</title>" in after
     assert _payload(after)["voxels"] is not None  # run.json's input, found beside the result
     assert _payload(after)["voxels"]["counts"] == _payload(before)["voxels"]["counts"]
     # Without an input it still works, without voxels.

@@ -613,7 +613,8 @@ def demo_subject(name: str, out_dir: Path, resolution: int, frames: int, seed: i
         start = time.perf_counter()
         result = run(volumes, show_progress=show_progress)
         run_seconds = time.perf_counter() - start
-        write_result(result, tmp / "result", volumes=volumes, report=report, show_progress=show_progress)
+        write_result(result, tmp / "result", volumes=volumes, report=report, show_progress=show_progress,
+                     title=f"mcubed demo: {name}")
         ev = evaluate(tmp / "result", gt_path)
         ev.result = str(out_dir / "result" / "motion.npz")
         ev.ground_truth = str(out_dir / "ground_truth.npz")

@@ -184,7 +184,7 @@ def run_info(result: Result, volumes=None, out_dir: Path | None = None) -> dict:
 
 
 def write_result(result: Result, out_dir: str | Path, volumes=None, report: bool = True,
-                 show_progress: bool = False) -> Path:
+                 show_progress: bool = False, title: str | None = None) -> Path:
     """Write a result folder, atomically: it appears complete or not at all.
 
     Parameters
@@ -199,6 +199,8 @@ def write_result(result: Result, out_dir: str | Path, volumes=None, report: bool
         Write ``report/index.html`` (needs ``volumes``).
     show_progress : bool
         A progress bar for the report's pass over the frames (stderr, a terminal).
+    title : str, optional
+        The report's title (default: from ``out_dir``'s name).
 
     Returns
     -------
@@ -218,7 +220,8 @@ def write_result(result: Result, out_dir: str | Path, volumes=None, report: bool
         if volumes is not None:
             result_glb(result, np.asarray(volumes.frame(0), dtype=bool), tmp / "subject.glb")
             if report:
-                from .report import write_report
+                from .report import report_title, write_report
 
-                write_report(tmp, volumes, tmp / "report", show_progress=show_progress)
+                write_report(tmp, volumes, tmp / "report", show_progress=show_progress,
+                             title=title or report_title(out_dir))
     return out_dir

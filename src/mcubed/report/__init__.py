@@ -24,7 +24,7 @@ from ..output import atomic_directory
 from .data import ReportData, load_report_data, viewer_data
 from .plots import body_palette, bone_length_figure, ellipsoid_count_figure, rigidity_figure, timing_figure
 
-__all__ = ["render_report", "serve", "write_report"]
+__all__ = ["render_report", "report_title", "serve", "write_report"]
 
 THREE_VERSION = "0.187.0"
 
@@ -124,6 +124,13 @@ table.summary td { padding: 2px 0; }
 """
 
 
+def report_title(folder: str | Path) -> str:
+    """The page title for a result folder: its name, with its parent's for a
+    folder called ``result`` (``human/result``)."""
+    where = Path(folder).resolve()
+    return f"mcubed result: {where.parent.name + '/' if where.name == 'result' else ''}{where.name}"
+
+
 def render_report(data: ReportData, volumes=None, title: str | None = None, show_progress: bool = False) -> str:
     """The report page as one HTML string."""
     e = data.ellipsoids
@@ -132,8 +139,7 @@ def render_report(data: ReportData, volumes=None, title: str | None = None, show
                     + [int(np.max(e[k], initial=-1)) + 1 for k in e if k == "body" or k.endswith("_body")])
     palette = body_palette(n_colours)
     payload = json.dumps(viewer_data(data, volumes, palette, show=show_progress), separators=(",", ":")).replace("</", "<\\/")
-    where = data.folder.resolve()
-    title = title or f"mcubed result: {where.parent.name + '/' if where.name == 'result' else ''}{where.name}"
+    title = title or report_title(data.folder)
     viewer = resources.files(__package__).joinpath("viewer.js").read_text(encoding="utf-8")
     note = "" if volumes is not None else (
         "<p><em>Voxels are not shown: the report was made without the result's input "
@@ -175,7 +181,7 @@ bodies (final) or those of each pass of steps 1–3.</p>
 
 
 def write_report(result_dir: str | Path, volumes=None, out_dir: str | Path | None = None,
-                 show_progress: bool = False) -> Path:
+                 show_progress: bool = False, title: str | None = None) -> Path:
     """Write ``report/index.html`` for a result folder, atomically.
 
     Parameters
@@ -188,6 +194,8 @@ def write_report(result_dir: str | Path, volumes=None, out_dir: str | Path | Non
         Where the report folder goes (default ``result_dir / "report"``).
     show_progress : bool
         A progress bar over the frames (their voxels) on stderr, when a terminal.
+    title : str, optional
+        The page's title (default: `report_title` of ``result_dir``).
 
     Returns
     -------
@@ -196,7 +204,7 @@ def write_report(result_dir: str | Path, volumes=None, out_dir: str | Path | Non
     """
     data = load_report_data(result_dir)
     out_dir = Path(out_dir) if out_dir is not None else Path(result_dir) / "report"
-    page = render_report(data, volumes, show_progress=show_progress)
+    page = render_report(data, volumes, title=title, show_progress=show_progress)
     with atomic_directory(out_dir) as tmp:
         (tmp / "index.html").write_text(page, encoding="utf-8")
         (tmp / "LICENSE-three").write_text(_vendor("LICENSE-three"), encoding="utf-8")
