@@ -127,3 +127,14 @@ def test_view_serves_the_report_on_localhost(demo):
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+def test_run_without_report(demo, tmp_path):
+    out = tmp_path / "result"
+    assert main(["run", str(demo / "volumes.npz"), "--out", str(out), "--no-report", "-q"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["ellipsoids.npz", "motion.npz", "run.json", "skeleton.bvh",
+                                                     "subject.glb"]
+    # An earlier result with a report is a result folder that run may replace.
+    assert main(["report", str(out), "-q"]) == 0
+    assert main(["run", str(demo / "volumes.npz"), "--out", str(out), "-q"]) == 0
+    assert (out / "report" / "index.html").is_file()
