@@ -160,3 +160,17 @@ def test_document_structure_and_skinning_follow_the_motion(bars, tmp_path):
         expected = (original[mask] - pivot) @ rotations[t, body].T + positions[t, body]
         np.testing.assert_allclose(moved[mask], expected, atol=1e-4)
     assert np.abs(moved[w1 > 0.999] - original[w1 > 0.999]).max() > 5 * VOXEL  # it really moved
+
+
+def test_bones_that_change_length_get_translation_channels(bars):
+    """The paper's per-frame joints move within their bodies: every joint then
+    carries its offset per frame, so the file still poses it where it is."""
+    _, _, joint, _, skinned = bars
+    positions, rotations, _ = _motion(joint)
+    positions[:, 1] += np.linspace(0, 3 * VOXEL, len(positions))[:, None] * np.array([0, 0, 1.0])
+    doc = gltf_document(skinned, ["root", "spine1"], np.array([-1, 0]), positions, rotations, FPS,
+                        bvh_axes(2), rigid=False)
+    paths = sorted((c.target.node, c.target.path) for c in doc.animations[0].channels)
+    assert paths == [(1, "rotation"), (1, "translation"), (2, "rotation"), (2, "translation")]
+    rigid = gltf_document(skinned, ["root", "spine1"], np.array([-1, 0]), positions, rotations, FPS, bvh_axes(2))
+    assert len(rigid.animations[0].channels) == 3

@@ -26,11 +26,14 @@ from .plots import body_palette, bone_length_figure, ellipsoid_count_figure, rig
 
 __all__ = ["render_report", "report_title", "serve", "write_report"]
 
-THREE_VERSION = "0.187.0"
 
 
 def _vendor(name: str) -> str:
     return resources.files(__package__).joinpath("vendor", name).read_text(encoding="utf-8")
+
+
+#: The vendored three.js release (`make vendor` records it).
+THREE_VERSION = _vendor("VERSION-three").strip()
 
 
 def _data_url(js: str) -> str:
