@@ -74,7 +74,7 @@ def test_viewer_data_matches_the_result(demo):
     vox = data["voxels"]
     counts = np.array(vox["counts"])
     assert len(counts) == t and np.all((counts > 0) & (counts <= MAX_VOXELS_PER_FRAME))
-    body = _decode(vox["body"], np.int8)
+    body = _decode(vox["body"], np.int16)
     assert len(body) == counts.sum() and set(body) <= set(labels[offsets[0]:offsets[-1]])
     travel = np.linalg.norm(joints - joints[:1], axis=-1).max(axis=0)
     assert data["movingJoint"] == int(np.argmax(travel))

@@ -2,7 +2,7 @@
 
 Everything the viewer draws is given in the Y-up axes of BVH and glTF
 (`mcubed.bvh.bvh_axes`), so three.js needs no axis conversion; large arrays are
-base64 of little-endian typed arrays (Float32, Int16, Int8), which the page turns
+base64 of little-endian typed arrays (Float32, Int16), which the page turns
 into JavaScript typed arrays without parsing numbers.
 """
 
@@ -128,7 +128,7 @@ def voxel_samples(volumes, labels: np.ndarray, offsets: np.ndarray, max_per_fram
     -------
     ijk : ndarray [S, 3] int16
         Voxel indices, frames concatenated.
-    body : ndarray [S] int8
+    body : ndarray [S] int16
     counts : ndarray [T] int
         Samples per frame.
     """
@@ -150,7 +150,7 @@ def voxel_samples(volumes, labels: np.ndarray, offsets: np.ndarray, max_per_fram
         if len(pick) > max_per_frame:
             pick = pick[np.linspace(0, len(pick) - 1, max_per_frame).round().astype(int)]
         ijk.append(idx[pick].astype(np.int16))
-        body.append(lab[pick].astype(np.int8))
+        body.append(lab[pick].astype(np.int16))
         counts.append(len(pick))
     return np.concatenate(ijk), np.concatenate(body), np.array(counts)
 
@@ -211,7 +211,7 @@ def viewer_data(data: ReportData, volumes=None, palette: list[str] | None = None
         # File position of voxel ijk: A (origin + s ijk) = (s A) ijk + A origin.
         linear = float(m["voxel_size"]) * a
         offset = a @ np.asarray(m["origin"], dtype=float)
-        out["voxels"] = {"ijk": b64(ijk, np.int16), "body": b64(body, np.int8),
+        out["voxels"] = {"ijk": b64(ijk, np.int16), "body": b64(body, np.int16),
                          "counts": [int(c) for c in counts], "linear": linear.tolist(),
                          "offset": offset.tolist()}
     return out

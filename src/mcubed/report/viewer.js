@@ -54,7 +54,7 @@ let voxels = null;
 const starts = [0];
 if (data.voxels) {
   const ijk = decode(data.voxels.ijk, Int16Array);
-  const body = decode(data.voxels.body, Int8Array);
+  const body = decode(data.voxels.body, Int16Array);
   const [L, o] = [data.voxels.linear, data.voxels.offset];
   const n = body.length;
   const pos = new Float32Array(3 * n);
