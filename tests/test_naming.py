@@ -107,3 +107,17 @@ def test_bvh_axes_is_a_rotation_that_puts_up_on_y(up):
     u = np.zeros(3)
     u[up] = 1
     np.testing.assert_allclose(a @ u, [0, 1, 0])
+
+
+def test_three_legs_a_side_get_letters_front_to_back():
+    """An insect: Y up, facing +x; three legs on each side (left is -z)."""
+    boxes = [((0, 20, -5), (40, 30, 5))]
+    joints = [[20, 25, 0]]
+    for x in (34, 18, 3):
+        for z in (-5, 3):
+            boxes.append(((x, 0, z), (x + 3, 19, z + 2)))
+            joints.append([x + 1, 20, z + 1])
+    pts, labs = _subject(boxes)
+    names = body_names(np.array([-1] + [0] * 6), np.array(joints, float), pts, labs, up=1,
+                       travel=np.array([20.0, 0, 0]))
+    assert names == ["root", "leftLegA1", "rightLegA1", "leftLegB1", "rightLegB1", "leftLegC1", "rightLegC1"]

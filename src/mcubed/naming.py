@@ -48,7 +48,6 @@ __all__ = ["BodyAxes", "body_axes", "body_names"]
 _UPWARDS = 0.5
 
 
-
 @dataclass(frozen=True)
 class BodyAxes:
     """The subject's own directions in world coordinates (unit vectors).
@@ -121,6 +120,13 @@ def _subtree(children: dict[int, list[int]], b: int) -> list[int]:
         out.append(k)
         stack.extend(children.get(k, []))
     return out
+
+
+def _chain_name(kind: str, side: str, tag: str) -> str:
+    """``leftArm``, ``frontLeftLeg``, ``leftArmB``, ``neck``, ``frontNeck``, ``tailA``."""
+    if tag in ("front", "back"):
+        return tag + side.capitalize() + kind.capitalize()
+    return f"{side}{kind}{tag}"
 
 
 def body_names(parents: np.ndarray, joints: np.ndarray, points: np.ndarray, labels: np.ndarray,
@@ -202,11 +208,7 @@ def body_names(parents: np.ndarray, joints: np.ndarray, points: np.ndarray, labe
         else:
             tags = [chr(ord("A") + i) for i in range(len(members))]
         for ch, tag in zip(members, tags):
-            if side:
-                base = tag + side.capitalize() if tag in ("front", "back") else side
-                base = f"{base}{kind}{tag if tag not in ('front', 'back') else ''}"
-            else:
-                base = f"{tag}{kind.capitalize()}" if tag in ("front", "back") else f"{kind}{tag}"
+            base = _chain_name(kind, side, tag)
             stack = [(ch[0], "", 1)]
             while stack:
                 b, branch, depth = stack.pop()
