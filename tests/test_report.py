@@ -129,11 +129,12 @@ def test_view_serves_the_report_on_localhost(demo):
         proc.wait(timeout=10)
 
 
-def test_run_without_report(demo, tmp_path):
+def test_run_without_report(demo, tmp_path, capsys):
     out = tmp_path / "result"
-    assert main(["run", str(demo / "volumes.npz"), "--out", str(out), "--no-report", "-q"]) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["ellipsoids.npz", "motion.npz", "run.json", "skeleton.bvh",
-                                                     "subject.glb"]
+    assert main(["run", str(demo / "volumes.npz"), "--out", str(out), "--no-report", "-q", "--json"]) == 0
+    files = ["ellipsoids.npz", "motion.npz", "run.json", "skeleton.bvh", "subject.glb"]
+    assert sorted(p.name for p in out.iterdir()) == files
+    assert json.loads(capsys.readouterr().out)["files"] == files
     # An earlier result with a report is a result folder that run may replace.
     assert main(["report", str(out), "-q"]) == 0
     assert main(["run", str(demo / "volumes.npz"), "--out", str(out), "-q"]) == 0

@@ -449,7 +449,7 @@ def run_summary(result, input_path: Path, out_dir: Path, read_seconds: float,
     return {
         "input": str(input_path),
         "output": str(out_dir),
-        "files": sorted(RESULT_FILES),
+        "files": sorted(p.name for p in out_dir.iterdir()) if out_dir.is_dir() else [],
         "frames": n,
         "grid_shape": list(grid.shape),
         "voxel_size": grid.voxel_size,
