@@ -110,7 +110,31 @@ def test_three_gltf_loader_loads_and_plays_the_animation(demo):
     assert np.linalg.norm(pos - arrays["joint_positions"][frames], axis=-1).max() < 0.1 * vs
     # ... and they move: some bone travels several voxels between two times.
     assert np.linalg.norm(pos[-1] - pos[0], axis=-1).max() > 3 * vs
-    assert np.all(np.isfinite(out["skinnedVertex0"]))
+    # three.js's skinning carries each vertex held by one body with that body's motion.
+    import pygltflib
+
+    gltf = pygltflib.GLTF2().load(str(result / "subject.glb"))
+    blob, attrs = gltf.binary_blob(), gltf.meshes[0].primitives[0].attributes
+
+    def accessor(index, dtype, width):
+        acc = gltf.accessors[index]
+        start = gltf.bufferViews[acc.bufferView].byteOffset + (acc.byteOffset or 0)
+        return np.frombuffer(blob, dtype, acc.count * width, start).reshape(acc.count, width)
+
+    sample = np.asarray(out["sample"])
+    bind = accessor(attrs.POSITION, np.float32, 3)[sample].astype(float) @ bvh_axes(int(arrays["up"]))
+    weights = accessor(attrs.WEIGHTS_0, np.float32, 4)[sample]
+    body = accessor(attrs.JOINTS_0, np.uint8, 4)[sample, 0]
+    held = weights[:, 0] > 0.999
+    assert held.sum() >= 16
+    with np.load(result / "motion.npz") as m:
+        rotations = m["joint_rotations"]
+    skinned = np.asarray(out["skinnedVertices"]) @ bvh_axes(int(arrays["up"]))
+    for k, frame in enumerate(frames):
+        b = body[held]
+        expected = (np.einsum("vij,vj->vi", rotations[frame, b], bind[held] - arrays["joint_positions"][0, b])
+                    + arrays["joint_positions"][frame, b])
+        assert np.linalg.norm(skinned[k, held] - expected, axis=-1).max() < 0.1 * vs
 
 
 def test_report_page_renders_offline_and_its_timeline_moves_the_skeleton(demo, tmp_path):

@@ -108,20 +108,22 @@ try {
       const clip = gltf.animations[0];
       mixer.clipAction(clip).play();
       const bones = skinned.skeleton.bones;
+      const count = skinned.geometry.attributes.position.count;
+      const sample = Array.from({ length: 64 }, (_, i) => Math.floor((i * count) / 64));
       const v = new THREE.Vector3();
-      const positions = times.map((t) => {
+      const positions = [];
+      const skinnedVertices = [];
+      for (const t of times) {
         mixer.setTime(t);
         gltf.scene.updateMatrixWorld(true);
-        return bones.map((b) => b.getWorldPosition(v).toArray());
-      });
-      // One vertex of the skinned mesh, deformed by the skeleton at the last time.
-      skinned.skeleton.update();
-      const vertex = skinned.getVertexPosition(0, new THREE.Vector3());
-      skinned.applyBoneTransform(0, vertex);
+        skinned.skeleton.update();
+        positions.push(bones.map((b) => b.getWorldPosition(v).toArray()));
+        // Vertices as three.js's skinning deforms them (SkinnedMesh.getVertexPosition).
+        skinnedVertices.push(sample.map((i) => skinned.getVertexPosition(i, v).toArray()));
+      }
       return { names: bones.map((b) => b.name), animations: gltf.animations.length,
-        duration: clip.duration, tracks: clip.tracks.length,
-        vertices: skinned.geometry.attributes.position.count, positions,
-        skinnedVertex0: vertex.toArray() };
+        duration: clip.duration, tracks: clip.tracks.length, vertices: count, positions,
+        sample, skinnedVertices };
     }, { url: `/data/${basename(file)}`, times });
   } else {
     const shot = rest[0];
