@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mcubed.bvh import forward_kinematics, read_bvh
+from mcubed.bvh import bvh_axes, forward_kinematics, read_bvh
 from mcubed.evaluate import evaluate
 from mcubed.export import write_result
 from mcubed.pipeline import Parameters, run
@@ -37,7 +37,7 @@ class Run:
                                                          resolution=resolution)
         self.volumes = open_volumes(self.volumes_path)
         self.result = run(self.volumes, Parameters())
-        self.out = write_result(self.result, folder / "result")
+        self.out = write_result(self.result, folder / "result", volumes=self.volumes)
         self.ev = evaluate(self.out, self.gt_path)
         ev = self.ev
         print(f"\n{subject} {resolution}³ {frames} frames: bodies {self.result.n_bodies} "
@@ -107,7 +107,8 @@ def test_robot_arm_all_joints_found(robot_arm):
 
 def test_outputs_follow_the_contract(any_run):
     r = any_run
-    assert sorted(p.name for p in r.out.iterdir()) == ["ellipsoids.npz", "motion.npz", "skeleton.bvh"]
+    assert sorted(p.name for p in r.out.iterdir()) == ["ellipsoids.npz", "motion.npz", "report", "run.json",
+                                                       "skeleton.bvh", "subject.glb"]
     t = r.frames
     with np.load(r.out / "motion.npz") as m:
         names, parents = list(m["joint_names"]), m["joint_parents"]
@@ -184,8 +185,11 @@ def test_bvh_round_trip_reproduces_joint_positions(any_run):
     assert motion.frame_time == pytest.approx(1.0 / fps, rel=1e-5)
     assert sorted(motion.skeleton.names) == sorted(names)
     order = [motion.skeleton.names.index(n) for n in names]
-    err = np.linalg.norm(pos[:, order] - expected, axis=-1) / r.volumes.grid.voxel_size
+    world = pos[:, order] @ bvh_axes(int(r.volumes.grid.up))  # the file is Y up
+    err = np.linalg.norm(world - expected, axis=-1) / r.volumes.grid.voxel_size
     assert err.max() < 0.1
+    # Upright in the file: the subject's up is the file's +Y.
+    assert np.ptp(pos[0, :, 1]) == pytest.approx(np.ptp(expected[0, :, int(r.volumes.grid.up)]))
 
 
 def test_results_are_deterministic(tmp_path):
@@ -193,6 +197,7 @@ def test_results_are_deterministic(tmp_path):
     volumes_path, _ = write_sequence(seq, tmp_path, resolution=48)
     outs = []
     for k in range(2):
-        outs.append(write_result(run(open_volumes(volumes_path)), tmp_path / f"run{k}"))
-    for name in ("motion.npz", "ellipsoids.npz", "skeleton.bvh"):
+        volumes = open_volumes(volumes_path)
+        outs.append(write_result(run(volumes), tmp_path / f"run{k}", volumes=volumes))
+    for name in ("motion.npz", "ellipsoids.npz", "skeleton.bvh", "subject.glb"):
         assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name

@@ -9,7 +9,7 @@
     order, -1 unassigned) and ``voxel_label_offsets`` [T + 1]; plus the grid
     (``origin``, ``voxel_size``, ``grid_shape``, ``fps``, ``up``),
     ``root_translation`` [T, 3] and ``joint_rotations`` [T, J, 3, 3] (each body's
-    rotation from the reference frame, the rotations the BVH encodes).
+    rotation from the reference frame, in world axes).
     Joint j is where body j hangs from its parent body, so J = B.
 ``DIR/ellipsoids.npz``
     The tracked ellipsoids that define the final bodies: ``parameters``
@@ -19,22 +19,34 @@
     under ``pass{k}_parameters``, ``pass{k}_body``, ``pass{k}_depth``,
     ``pass{k}_t_split``, ``pass{k}_t_sp``, ``pass{k}_integrals``, plus the
     per-frame repairs of the first pass (``splits``, ``merges``, ``raw_counts``).
+``DIR/subject.glb``
+    The subject's surface in the reference frame, skinned to the skeleton and
+    animated with its motion (glTF 2.0, `mcubed.gltf`); written when the input
+    volumes are passed to `write_result` (as ``mcubed run`` and ``demo`` do).
+``DIR/run.json``
+    Frames, body and joint names, the parameters used and the seconds per stage.
+``DIR/report/index.html``
+    A self-contained page about the result (`mcubed.report`); written with the
+    input volumes, like ``subject.glb``.
 ``DIR/skeleton.bvh``
-    Hierarchy from the skeleton, rest offsets from the reference frame, root
-    translation + ZXY joint rotations per frame, frame time 1 / fps. Its forward
-    kinematics reproduce ``joint_positions``.
+    Hierarchy from the skeleton, joints named by `mcubed.naming`, rest offsets
+    from the reference frame (frame 0), in BVH's Y-up axes (`mcubed.bvh.bvh_axes`),
+    root translation + ZXY joint rotations per frame, frame time 1 / fps. Its
+    forward kinematics, mapped back by ``bvh_axes(up).T``, reproduce
+    ``joint_positions``.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 
-from .bvh import BvhMotion, BvhSkeleton, matrix_to_euler, motion_from_transforms, unwrap_euler, write_bvh
+from .bvh import BvhMotion, BvhSkeleton, bvh_axes, matrix_to_euler, motion_from_transforms, unwrap_euler, write_bvh
 from .ellipsoid import rotation_to_quaternion
 from .matching import Paths
-from .output import atomic_directory, save_npz
+from .output import atomic_directory, atomic_file, save_npz
 from .pipeline import Result
 
 ROTATION_ORDER = "ZXY"
@@ -94,8 +106,28 @@ def ellipsoid_arrays(result: Result) -> dict[str, np.ndarray]:
     return out
 
 
+def bvh_frame(result: Result) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Joint positions [T, J, 3] and body rotations [T, J, 3, 3] of the result in
+    the Y-up axes of BVH and glTF (`mcubed.bvh.bvh_axes`), and that map [3, 3].
+
+    A file position ``q`` is the world position ``A.T @ q``.
+    """
+    a = bvh_axes(result.grid.up)
+    pos = result.joint_positions @ a.T
+    rots = a @ result.motion.rotations @ a.T
+    return pos, rots, a
+
+
 def bvh_motion(result: Result) -> BvhMotion:
-    """The BVH of the result: rest pose = the reference frame.
+    """The BVH of the result.
+
+    Rest pose: the reference frame (frame 0), whose voxels define the bodies, the
+    labels and the mesh of ``subject.glb``; so the BVH's rest offsets, the glTF
+    bind pose and the mesh agree. Axes: BVH's Y up (`mcubed.bvh.bvh_axes`), so
+    the subject stands upright in the importers; positions stay in world units
+    (the voxel size times voxels). Root: OFFSET 0 and absolute position
+    channels, which three.js and Blender read alike. Rotation channels ``ZXY``
+    on every joint, frame time 1 / fps.
 
     With motion-derived joints the skeleton is rigid, so root translation plus
     the bodies' rotations reproduce every joint. The paper's per-frame joints move
@@ -104,17 +136,15 @@ def bvh_motion(result: Result) -> BvhMotion:
     """
     names = result.joint_names
     parents = result.joint_parents
-    rest = result.joint_positions[0]
+    pos, rots, _ = bvh_frame(result)
+    rest = pos[0]
     frame_time = 1.0 / result.grid.fps
-    motion = motion_from_transforms(names, parents, rest, result.joint_positions[:, 0],
-                                    result.motion.rotations, frame_time, order=ROTATION_ORDER)
+    motion = motion_from_transforms(names, parents, rest, pos[:, 0], rots, frame_time, order=ROTATION_ORDER)
     if result.parameters.joints != "paper":
         return motion
     # Offsets that move with the paper's joints: the position channels hold, in
     # the parent's rotated frame, how far each joint is from its rest offset.
     sk = motion.skeleton
-    rots = result.motion.rotations
-    pos = result.joint_positions
     blocks = [pos[:, 0]]
     channels = [sk.channels[0]]
     for j in range(len(names)):
@@ -131,12 +161,67 @@ def bvh_motion(result: Result) -> BvhMotion:
     return BvhMotion(skeleton=skeleton, frame_time=frame_time, values=np.concatenate(blocks, axis=1))
 
 
-def write_result(result: Result, out_dir: str | Path) -> Path:
-    """Write ``motion.npz``, ``ellipsoids.npz`` and ``skeleton.bvh`` into
-    ``out_dir``, atomically: the folder appears complete or not at all."""
+def run_info(result: Result, volumes=None, out_dir: Path | None = None) -> dict:
+    """The contents of ``run.json``: what the run used and how long it took, and
+    where its input was (absolute, and relative to ``out_dir``), for the report."""
+    import os
+    from dataclasses import asdict
+
+    source = getattr(volumes, "source", None)
+    where = {}
+    if source is not None:
+        where["input"] = str(Path(source).resolve())
+        if out_dir is not None:
+            where["input_relative"] = os.path.relpath(Path(source).resolve(), Path(out_dir).resolve())
+    return {
+        **where,
+        "frames": int(result.n_frames),
+        "bodies": list(result.body_names),
+        "joints": list(result.joint_names),
+        "parameters": asdict(result.parameters),
+        "timings": {k: float(v) for k, v in result.timings.items()},
+    }
+
+
+def write_result(result: Result, out_dir: str | Path, volumes=None, report: bool = True,
+                 show_progress: bool = False, title: str | None = None) -> Path:
+    """Write a result folder, atomically: it appears complete or not at all.
+
+    Parameters
+    ----------
+    result : Result
+    out_dir : path
+    volumes : VolumeSequence, optional
+        The run's input. Its frame 0 (the reference frame) gives the mesh of
+        ``subject.glb`` and its voxels the viewer of ``report/``; without it
+        those two are not written.
+    report : bool
+        Write ``report/index.html`` (needs ``volumes``).
+    show_progress : bool
+        A progress bar for the report's pass over the frames (stderr, a terminal).
+    title : str, optional
+        The report's title (default: from ``out_dir``'s name).
+
+    Returns
+    -------
+    Path
+        ``out_dir``, holding ``motion.npz``, ``ellipsoids.npz``, ``skeleton.bvh``,
+        ``run.json`` and, with ``volumes``, ``subject.glb`` and ``report/``.
+    """
+    from .gltf import result_glb
+
     out_dir = Path(out_dir)
     with atomic_directory(out_dir) as tmp:
         save_npz(tmp / "motion.npz", **motion_arrays(result))
         save_npz(tmp / "ellipsoids.npz", **ellipsoid_arrays(result))
         write_bvh(tmp / "skeleton.bvh", bvh_motion(result))
+        with atomic_file(tmp / "run.json") as f:
+            f.write_text(json.dumps(run_info(result, volumes, out_dir), indent=1) + "\n")
+        if volumes is not None:
+            result_glb(result, np.asarray(volumes.frame(0), dtype=bool), tmp / "subject.glb")
+            if report:
+                from .report import report_title, write_report
+
+                write_report(tmp, volumes, tmp / "report", show_progress=show_progress,
+                             title=title or report_title(out_dir))
     return out_dir
