@@ -652,7 +652,10 @@ def run(
     smooth = params.smoothing and params.joints != "paper"
     articulated = smooth_motion(motion, skeleton.joints) if smooth else motion
     if params.joints == "paper":
-        joints_vox = paper_joints(paths, body_of_path, skeleton)
+        # Bodies that the refinement found in the voxels have no ellipsoids;
+        # their joints are the motion's.
+        joints_vox = paper_joints(paths, body_of_path, skeleton,
+                                  fallback=forward_joint_positions(skeleton, articulated))
     else:
         joints_vox = forward_joint_positions(skeleton, articulated)
     grid = volumes.grid

@@ -404,7 +404,7 @@ def forward_joint_positions(skeleton: Skeleton, motion: BodyMotion) -> np.ndarra
 
 
 def paper_joints(paths: Paths, body_of_path: np.ndarray, skeleton: Skeleton,
-                 steps: int = 40) -> np.ndarray:
+                 steps: int = 40, fallback: np.ndarray | None = None) -> np.ndarray:
     """Per-frame joints by axis growing, as in M³ [T, B, 3] (voxel units).
 
     For every pair of an ellipsoid of the child body and one of the parent body,
@@ -413,19 +413,22 @@ def paper_joints(paths: Paths, body_of_path: np.ndarray, skeleton: Skeleton,
     point (tried both ways). The joint of a frame is the mean of its entry points;
     where none exists (the bodies' shells do not meet), the midpoint of the two
     closest centres. The root joint follows the root body's ellipsoids' centroid.
+    Where a body or its parent has no ellipsoids (found in the voxels by the
+    refinement), the joint is taken from ``fallback`` [T, B, 3] (zeros if None).
     """
     t_count = paths.n_frames
     n = len(skeleton.parents)
-    out = np.zeros((t_count, n, 3))
+    out = np.zeros((t_count, n, 3)) if fallback is None else fallback.copy()
     frac = np.linspace(0.0, 2.0, steps)[1:]
     for b in range(n):
         mine = np.flatnonzero(body_of_path == b)
-        if skeleton.parents[b] < 0 or mine.size == 0:
-            if mine.size:
-                w = paths.counts[:, mine].astype(float)
-                out[:, b] = (w[..., None] * paths.centers[:, mine]).sum(1) / np.maximum(w.sum(1), 1)[:, None]
+        theirs = np.flatnonzero(body_of_path == skeleton.parents[b]) if skeleton.parents[b] >= 0 else mine
+        if mine.size == 0 or theirs.size == 0:
+            continue  # a body found from the voxels alone has no ellipsoids to grow
+        if skeleton.parents[b] < 0:
+            w = paths.counts[:, mine].astype(float)
+            out[:, b] = (w[..., None] * paths.centers[:, mine]).sum(1) / np.maximum(w.sum(1), 1)[:, None]
             continue
-        theirs = np.flatnonzero(body_of_path == skeleton.parents[b])
         for t in range(t_count):
             entries = []
             for src, dst in ((mine, theirs), (theirs, mine)):
