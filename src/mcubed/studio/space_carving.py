@@ -1,0 +1,271 @@
+"""Space carving: remove the visual hull's phantom volume by colour consistency.
+
+A visual hull holds every voxel whose projection lies inside all silhouettes,
+which includes *phantom* volume that no camera can tell apart from the subject
+by its silhouette alone (concavities, the space between limbs). Space carving
+(Kutulakos & Seitz, "A Theory of Shape by Space Carving", 2000) removes surface
+voxels whose colours disagree across the views that see them: a voxel on the
+real surface shows the same (Lambertian) surface point to every camera, while
+a phantom voxel shows each camera whatever real surface lies behind it.
+
+Visibility is exact for the current voxel set: each sweep renders the exposed
+faces of the surface voxels into a per-view item buffer with
+`mcubed.studio.raster.rasterize`, so a voxel is judged only on the pixels where
+it is the front-most surface. Inconsistent voxels of a sweep are removed
+together (the shape only shrinks, so the visibility of the rest only grows),
+and sweeps repeat until none is removed.
+
+Consistency test: the variance between a voxel's per-view mean colours is
+compared with ``k²`` times the colour variance expected anyway, the variance
+of its pixels within each view (texture inside its footprint), never taken
+below the sensor noise variance (estimated from the images against the empty
+background, `estimate_noise`): the F ratio of a one-way analysis of variance
+with the views as groups. Nothing is tuned per data set.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from ..volumes import Grid
+from .cameras import Camera
+from .raster import rasterize
+
+__all__ = ["CarvingResult", "estimate_noise", "mask_hull", "space_carve"]
+
+#: Default ``k``: carve when the F ratio exceeds k². Far above an F test's
+#: critical value because the pixels of a footprint are not independent samples
+#: (texture, and pixels that see past the edge of the real surface inside the
+#: voxel); `benchmarks/bench_carving.py` measures the trade-off.
+CONSISTENCY_K = 5.0
+#: A view judges a voxel only if the voxel owns at least this many of its pixels.
+MIN_PIXELS = 2
+
+# The six face directions of a voxel and the corner offsets of each face (in
+# units of voxels from the voxel's lower corner), ordered around the face.
+_DIRS = np.array([[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]])
+_FACE_CORNERS = np.array([
+    [[0, 0, 0], [0, 1, 0], [0, 1, 1], [0, 0, 1]],
+    [[1, 0, 0], [1, 1, 0], [1, 1, 1], [1, 0, 1]],
+    [[0, 0, 0], [1, 0, 0], [1, 0, 1], [0, 0, 1]],
+    [[0, 1, 0], [1, 1, 0], [1, 1, 1], [0, 1, 1]],
+    [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]],
+    [[0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]],
+])
+
+
+@dataclass
+class CarvingResult:
+    """The carved voxel set and what it took.
+
+    Attributes
+    ----------
+    occupancy : ndarray [X, Y, Z] bool
+        The photo-consistent voxels (a subset of the start).
+    removed : int
+        Voxels carved away.
+    sweeps : int
+        Sweeps run (the last one removed nothing unless ``max_sweeps`` stopped it).
+    noise_std : float
+        The sensor noise level used (intensity range 0..1).
+    seconds : float
+    """
+
+    occupancy: np.ndarray
+    removed: int
+    sweeps: int
+    noise_std: float
+    seconds: float
+
+
+def estimate_noise(images: list[np.ndarray], backgrounds: list[np.ndarray],
+                   masks: list[np.ndarray]) -> float:
+    """Sensor noise std (intensity range 0..1) from images and empty backgrounds.
+
+    Outside the (dilated) silhouettes an image and its background differ only by
+    two independent noise draws, so the spread of their difference is √2 times
+    the noise; the median absolute deviation keeps it robust to anything that
+    does move there (shadows, a mask a pixel too tight).
+    """
+    diffs = []
+    for img, bg, m in zip(images, backgrounds, masks):
+        outside = ~ndimage.binary_dilation(np.asarray(m) > 0, iterations=2)
+        d = _unit(img)[outside] - _unit(bg)[outside]
+        diffs.append(d.ravel())
+    d = np.concatenate(diffs)
+    dev = np.abs(d - np.median(d))
+    # The MAD of 8-bit data is a whole number of levels, too coarse for a noise
+    # of a few levels: it only sets the cut-off of outliers, then the spread is
+    # measured on what is left.
+    mad = max(float(np.median(dev)), 1.0 / 255.0)
+    return float(np.std(d[dev <= 5.0 * 1.4826 * mad]) / np.sqrt(2.0))
+
+
+def _unit(image: np.ndarray) -> np.ndarray:
+    """An image as float colours in 0..1 (uint8 or uint16 scaled by their range)."""
+    a = np.asarray(image)
+    if a.dtype.kind in "ui":
+        return a.astype(np.float64) / float(np.iinfo(a.dtype).max)
+    return a.astype(np.float64)
+
+
+def mask_hull(grid: Grid, cameras: list[Camera], masks: list[np.ndarray], dilate: int = 1) -> np.ndarray:
+    """A conservative visual hull by testing voxel centres against silhouettes.
+
+    A voxel is kept when its centre projects, in every camera, inside the image
+    and onto the silhouette dilated by ``dilate`` pixels (so that a centre just
+    inside the subject but rounding to a pixel outside its mask is kept: the
+    hull contains the subject's voxels). For tests and benchmarks of carving; the
+    studio reader's exact hull does the real work.
+    """
+    idx = np.indices(grid.shape).reshape(3, -1).T
+    keep = np.ones(len(idx), dtype=bool)
+    for cam, m in zip(cameras, masks):
+        mm = np.asarray(m) > 0
+        if dilate > 0:
+            mm = ndimage.binary_dilation(mm, iterations=dilate)
+        pts = grid.to_world(idx[keep])
+        uv, z = cam.project(pts)
+        ij = np.round(uv).astype(np.int64)
+        inside = (z > 0) & (ij[:, 0] >= 0) & (ij[:, 0] < cam.width) & (ij[:, 1] >= 0) & (ij[:, 1] < cam.height)
+        ok = np.zeros(len(pts), dtype=bool)
+        ok[inside] = mm[ij[inside, 1], ij[inside, 0]]
+        keep[np.flatnonzero(keep)[~ok]] = False
+    return keep.reshape(grid.shape)
+
+
+def _surface_faces(occ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exposed faces of the voxel set: their voxel (flat index) and direction."""
+    pad = np.pad(occ, 1)
+    vox, dirs = [], []
+    for d, (dx, dy, dz) in enumerate(_DIRS):
+        nb = pad[1 + dx: pad.shape[0] - 1 + dx, 1 + dy: pad.shape[1] - 1 + dy, 1 + dz: pad.shape[2] - 1 + dz]
+        exposed = np.flatnonzero(occ & ~nb)
+        vox.append(exposed)
+        dirs.append(np.full(exposed.size, d))
+    return np.concatenate(vox), np.concatenate(dirs)
+
+
+def _face_mesh(vox: np.ndarray, dirs: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """World vertices and triangles (two per face, face ``i`` → triangles 2i, 2i+1)
+    of the given voxel faces, sharing the corners of the voxel lattice so that
+    adjacent faces leave no gap in the item buffer."""
+    shape = np.asarray(grid.shape)
+    ijk = np.stack(np.unravel_index(vox, grid.shape), axis=1)
+    corners = ijk[:, None, :] + _FACE_CORNERS[dirs]  # [F, 4, 3] lattice points
+    lattice = shape + 1
+    ids = (corners[..., 0] * lattice[1] + corners[..., 1]) * lattice[2] + corners[..., 2]
+    uniq, inv = np.unique(ids.ravel(), return_inverse=True)
+    inv = inv.reshape(-1, 4)
+    lat = np.stack(np.unravel_index(uniq, tuple(lattice)), axis=1)
+    verts = grid.to_world(lat - 0.5)  # voxel centres are at integer indices
+    tris = np.empty((2 * len(vox), 3), dtype=np.int64)
+    tris[0::2] = inv[:, [0, 1, 2]]
+    tris[1::2] = inv[:, [0, 2, 3]]
+    return verts, tris
+
+
+def _view_stats(cam: Camera, image: np.ndarray, mask: np.ndarray | None, vox: np.ndarray,
+                dirs: np.ndarray, grid: Grid, n_vox: int, slot: np.ndarray):
+    """Per-voxel pixel count, colour sum and sum of squares in one view."""
+    # Back faces can never be the front-most surface of a closed voxel set.
+    ijk = np.stack(np.unravel_index(vox, grid.shape), axis=1)
+    centre = grid.to_world(ijk + 0.5 * _DIRS[dirs])
+    front = np.einsum("ij,ij->i", centre - cam.center, _DIRS[dirs].astype(float)) < 0
+    fv, fd = vox[front], dirs[front]
+    verts, tris = _face_mesh(fv, fd, grid)
+    r = rasterize(cam, verts, tris)
+    m = r.mask if mask is None else r.mask & mask
+    owner = slot[fv[r.triangle[m] // 2]]
+    col = image[m]
+    count = np.bincount(owner, minlength=n_vox)
+    s1 = np.stack([np.bincount(owner, col[:, c], n_vox) for c in range(3)], axis=1)
+    s2 = np.stack([np.bincount(owner, col[:, c] ** 2, n_vox) for c in range(3)], axis=1)
+    return count, s1, s2
+
+
+def space_carve(
+    occupancy: np.ndarray, grid: Grid, cameras: list[Camera], images: list[np.ndarray],
+    noise_std: float, masks: list[np.ndarray] | None = None, k: float = CONSISTENCY_K,
+    min_pixels: int = MIN_PIXELS, max_sweeps: int | None = None,
+) -> CarvingResult:
+    """Carve photo-inconsistent voxels from a voxel set (e.g. a visual hull).
+
+    Parameters
+    ----------
+    occupancy : ndarray [X, Y, Z] bool
+        The start (a superset of the subject, such as its visual hull).
+    grid : Grid
+        Where the voxels are.
+    cameras : list of Camera
+    images : list of ndarray [H, W, 3]
+        One colour image per camera (uint8/uint16, or floats in 0..1).
+    noise_std : float
+        Sensor noise std in 0..1 units (`estimate_noise`).
+    masks : list of ndarray [H, W], optional
+        Silhouettes (non-zero = subject): only pixels inside them count, since
+        the rest show the background, not the voxel.
+    k : float
+        A voxel seen by at least two views is carved when the variance of its
+        per-view mean colours (weighted by pixel counts, as in a one-way
+        analysis of variance with the views as groups) exceeds ``k²`` times the
+        variance within the views, which is at least the sensor noise variance:
+        the F ratio of the ANOVA, in "standard deviations" ``k``.
+    min_pixels : int
+        A view counts for a voxel when the voxel owns at least this many pixels.
+    max_sweeps : int, optional
+        Stop after this many sweeps (default: the grid's largest dimension,
+        more than the deepest layer carving could reach).
+
+    Returns
+    -------
+    CarvingResult
+    """
+    start = time.perf_counter()
+    occ = np.array(occupancy, dtype=bool, copy=True)
+    imgs = [_unit(im)[..., :3] for im in images]
+    sil = [None] * len(imgs) if masks is None else [np.asarray(m) > 0 for m in masks]
+    if max_sweeps is None:
+        max_sweeps = int(max(grid.shape))
+    removed = 0
+    sweeps = 0
+    while sweeps < max_sweeps:
+        sweeps += 1
+        vox, dirs = _surface_faces(occ)
+        if vox.size == 0:
+            break
+        surface = np.unique(vox)
+        slot = np.full(occ.size, -1, dtype=np.int64)
+        slot[surface] = np.arange(surface.size)
+        n = surface.size
+        views = np.zeros(n, dtype=np.int64)
+        pixels = np.zeros(n)  # N: pixels over all views
+        total = np.zeros((n, 3))  # Σ colour
+        weighted_sq = np.zeros((n, 3))  # Σ over views of pixels × squared view mean
+        within = np.zeros((n, 3))  # Σ over views of squared deviations from the view mean
+        for cam, img, m in zip(cameras, imgs, sil):
+            count, s1, s2 = _view_stats(cam, img, m, vox, dirs, grid, n, slot)
+            ok = count >= min_pixels
+            c = count[ok][:, None].astype(float)
+            views[ok] += 1
+            pixels[ok] += c[:, 0]
+            total[ok] += s1[ok]
+            weighted_sq[ok] += s1[ok] ** 2 / c
+            within[ok] += np.maximum(s2[ok] - s1[ok] ** 2 / c, 0.0)
+        judged = views >= 2
+        nv, npx = views[judged].astype(float), pixels[judged]
+        # One-way analysis of variance of the pixel colours, views as groups.
+        between = (weighted_sq[judged] - total[judged] ** 2 / npx[:, None]).mean(axis=1) / (nv - 1.0)
+        within_var = within[judged].mean(axis=1) / np.maximum(npx - nv, 1.0)
+        ratio = np.maximum(between, 0.0) / (within_var + noise_std ** 2)
+        bad = ratio > k * k
+        carve = surface[judged][bad]
+        if carve.size == 0:
+            break
+        occ.ravel()[carve] = False
+        removed += int(carve.size)
+    return CarvingResult(occ, removed, sweeps, float(noise_std), time.perf_counter() - start)
