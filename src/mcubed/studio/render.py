@@ -212,8 +212,9 @@ def body_colours(n_bodies: int) -> np.ndarray:
 
 def subject_albedo(material: np.ndarray, body: np.ndarray, scale: float, n_bodies: int) -> np.ndarray:
     """Texture of the subject: base colour × a smooth 3-D pattern of the material
-    coordinates with a period of a tenth of the subject's extent."""
-    k = 2.0 * np.pi / (0.1 * scale)
+    coordinates with a period of a fifth of the subject's extent (finer patterns
+    alias at studio resolutions and blur colour consistency)."""
+    k = 2.0 * np.pi / (0.2 * scale)
     p = material * k
     pattern = np.sin(p[..., 0]) * np.sin(p[..., 1] + 0.7) * np.sin(p[..., 2] + 1.3)
     fine = np.sin(2.3 * p[..., 0] + 1.7 * p[..., 1] - 1.9 * p[..., 2])
