@@ -335,3 +335,34 @@ def test_space_carving_keeps_a_consistent_convex_solid():
     hull = mask_hull(grid, cams, masks)
     carved = space_carve(hull, grid, cams, images, NOISE_STD, masks=masks).occupancy
     assert (true & ~carved).sum() <= 0.02 * true.sum()
+
+
+# --------------------------------------------------------------------------- real data
+def _shared():
+    import os
+    from pathlib import Path
+
+    default = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+    return Path(os.environ.get("MCUBED_SHARED_DATA", default))
+
+
+@pytest.mark.shared
+@pytest.mark.parametrize("kind", ["--mesh", "--bvh"])
+def test_synth_real_recordings(kind, tmp_path):
+    path = _shared() / ("horse_gallop_mesh_sequence.npz" if kind == "--mesh" else "cmu_131_01_walk.bvh")
+    if not path.is_file():
+        pytest.skip(f"{path} is absent")
+    out = tmp_path / "real"
+    assert main(["synth", str(out), kind, str(path), "--up", "1", "--frames", "2", "--cameras", "2",
+                 "--size", "80x60", "--quiet"]) == 0
+    vol = open_volumes(out / "solid")
+    gt = GroundTruth.load(out / "ground_truth.npz")
+    assert vol.n_frames == gt.n_frames == 2
+    for t in range(2):
+        occ = vol.frame(t).astype(bool)
+        assert occ.sum() > 1000 and gt.frame_labels(t).size == occ.sum()
+        for cam in ("cam00", "cam01"):
+            m = iio.imread(out / "masks" / cam / f"{t:06d}.png") > 0
+            assert 0.01 < m.mean() < 0.5
+    if kind == "--bvh":
+        assert gt.joint_positions.shape[1] > 10 and gt.frame_labels(0).min() >= 0

@@ -159,7 +159,6 @@ def rasterize(
 def _raster_chunk(ids, side, f, uv, z, lo, hi, area, width, depth, tri, bary) -> None:
     """Test every candidate pixel of triangles ``ids`` (bounding boxes up to
     ``side`` pixels) and merge the covered fragments into the buffers."""
-    n = ids.size
     off = np.arange(side)
     px = lo[ids, 0][:, None, None] + off[None, None, :]  # [n, 1, side]
     py = lo[ids, 1][:, None, None] + off[None, :, None]  # [n, side, 1]

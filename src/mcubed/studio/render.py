@@ -30,6 +30,7 @@ from __future__ import annotations
 import colorsys
 import json
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -43,7 +44,6 @@ from ..output import atomic_directory, atomic_file
 from ..progress import progress
 from ..synth.model import SyntheticSequence
 from ..synth.voxelize import voxelize_model
-from ..volumes import Grid
 from ..voxelize import fit_grid_voxel_size, mesh_topology, voxelize_mesh
 from .cameras import Camera, ring_cameras, write_cameras_json
 from .meshes import model_mesh, pose_mesh, vertex_normals
@@ -386,8 +386,6 @@ def render_studio(
     -------
     StudioSummary
     """
-    import time
-
     start = time.perf_counter()
     if cameras is None:
         cameras = studio_cameras(subject, n_cameras, size[0], size[1])
