@@ -169,18 +169,16 @@ def _face_mesh(vox: np.ndarray, dirs: np.ndarray, grid: Grid) -> tuple[np.ndarra
     return verts, tris
 
 
-def _view_stats(cam: Camera, image: np.ndarray, mask: np.ndarray | None, vox: np.ndarray,
-                dirs: np.ndarray, grid: Grid, n_vox: int, slot: np.ndarray):
+def _view_stats(cam: Camera, image: np.ndarray, mask: np.ndarray | None, verts: np.ndarray,
+                tris: np.ndarray, face_centre: np.ndarray, face_normal: np.ndarray,
+                owner_of_face: np.ndarray, n_vox: int):
     """Per-voxel pixel count, colour sum and sum of squares in one view."""
     # Back faces can never be the front-most surface of a closed voxel set.
-    ijk = np.stack(np.unravel_index(vox, grid.shape), axis=1)
-    centre = grid.to_world(ijk + 0.5 * _DIRS[dirs])
-    front = np.einsum("ij,ij->i", centre - cam.center, _DIRS[dirs].astype(float)) < 0
-    fv, fd = vox[front], dirs[front]
-    verts, tris = _face_mesh(fv, fd, grid)
-    r = rasterize(cam, verts, tris)
+    front = np.flatnonzero(np.einsum("ij,ij->i", face_centre - cam.center, face_normal) < 0)
+    sub = tris.reshape(-1, 2, 3)[front].reshape(-1, 3)
+    r = rasterize(cam, verts, sub)
     m = r.mask if mask is None else r.mask & mask
-    owner = slot[fv[r.triangle[m] // 2]]
+    owner = owner_of_face[front[r.triangle[m] // 2]]
     col = image[m]
     count = np.bincount(owner, minlength=n_vox)
     s1 = np.stack([np.bincount(owner, col[:, c], n_vox) for c in range(3)], axis=1)
@@ -247,8 +245,12 @@ def space_carve(
         total = np.zeros((n, 3))  # Σ colour
         weighted_sq = np.zeros((n, 3))  # Σ over views of pixels × squared view mean
         within = np.zeros((n, 3))  # Σ over views of squared deviations from the view mean
+        verts, tris = _face_mesh(vox, dirs, grid)
+        normal = _DIRS[dirs].astype(float)
+        centre = grid.to_world(np.stack(np.unravel_index(vox, grid.shape), axis=1) + 0.5 * normal)
+        owner_of_face = slot[vox]
         for cam, img, m in zip(cameras, imgs, sil):
-            count, s1, s2 = _view_stats(cam, img, m, vox, dirs, grid, n, slot)
+            count, s1, s2 = _view_stats(cam, img, m, verts, tris, centre, normal, owner_of_face, n)
             ok = count >= min_pixels
             c = count[ok][:, None].astype(float)
             views[ok] += 1
