@@ -3,7 +3,8 @@
 Usage::
 
     .venv/bin/python benchmarks/bench_carving.py [--frames 2] [--size 640x480]
-        [--cameras 8] [--k 3,4,5,6] [--subjects human,quadruped,robot_arm] [--cmu]
+        [--cameras 8] [--k 2,2.5,3] [--subjects human,quadruped,robot_arm] [--cmu]
+        [--no-robust]
 
 For each subject a studio data set is rendered with `render_studio` (timed per
 frame), read back from its PNG files, and per frame: the visual hull of the
@@ -15,7 +16,8 @@ exact silhouettes (voxel centres against the masks dilated by a pixel,
 * removed = fraction of that phantom volume carving removes; the same for the
   phantom farther than 1.5 voxels from the solid (the concavities, without
   the boundary shell every hull of sampled silhouettes has);
-* eaten = fraction of the true solid's voxels carving removes;
+* eaten = fraction of the true solid's voxels carving removes, and of those
+  deeper than its outer voxel layer;
 * time per frame of the carving (median over frames).
 
 ``--cmu`` adds the CMU walk from ``../shared/data`` (skipped when absent).
@@ -68,19 +70,22 @@ def bench_studio(name: str, seq: SyntheticSequence, args, ks: list[float]) -> No
             # Phantom beyond the solid's boundary layer: the hull's concavity
             # fill, not the sub-voxel shell that any hull has.
             deep = phantom & (ndimage.distance_transform_edt(~true) > 1.5)
+            inner = ndimage.distance_transform_edt(true) > 1.5  # below the outer voxel layer
             for k in ks:
-                r = space_carve(hull, grid, cams, images, sigma, masks=masks, k=k)
+                r = space_carve(hull, grid, cams, images, sigma, masks=masks, k=k, robust=args.robust)
                 gone = ~r.occupancy
                 rows[k].append((phantom.sum() / true.sum(), (phantom & gone).sum() / phantom.sum(),
                                 deep.sum() / true.sum(), (deep & gone).sum() / max(deep.sum(), 1),
-                                (true & gone).sum() / true.sum(), r.seconds, r.sweeps, hull_s, sigma))
+                                (true & gone).sum() / true.sum(), (inner & gone).sum() / true.sum(),
+                                r.seconds, r.sweeps, hull_s, sigma))
         for k in ks:
             a = np.array(rows[k])
             print(f"  k={k:g}: phantom {100 * a[:, 0].mean():5.1f} % of the solid, removed "
                   f"{100 * a[:, 1].mean():5.1f} %; beyond 1.5 voxels {100 * a[:, 2].mean():5.1f} %, removed "
-                  f"{100 * a[:, 3].mean():5.1f} %; true solid eaten {100 * a[:, 4].mean():5.2f} %; "
-                  f"carving {np.median(a[:, 5]):5.2f} s/frame ({np.median(a[:, 6]):.0f} sweeps), "
-                  f"hull {np.median(a[:, 7]):.2f} s, noise {a[:, 8].mean():.4f}")
+                  f"{100 * a[:, 3].mean():5.1f} %; true solid eaten {100 * a[:, 4].mean():5.2f} % "
+                  f"({100 * a[:, 5].mean():.2f} % below its outer layer); "
+                  f"carving {np.median(a[:, 6]):5.2f} s/frame ({np.median(a[:, 7]):.0f} sweeps), "
+                  f"hull {np.median(a[:, 8]):.2f} s, noise {a[:, 9].mean():.4f}")
 
 
 def main() -> None:
@@ -88,13 +93,15 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=2)
     p.add_argument("--size", default="640x480")
     p.add_argument("--cameras", type=int, default=8)
-    p.add_argument("--k", default="3,4,5,6")
+    p.add_argument("--k", default="2,2.5,3")
     p.add_argument("--subjects", default="human,quadruped,robot_arm")
     p.add_argument("--cmu", action="store_true")
+    p.add_argument("--no-robust", dest="robust", action="store_false",
+                   help="judge voxels on all their views, without leaving one out")
     args = p.parse_args()
     args.size = tuple(int(v) for v in args.size.lower().split("x"))
     ks = [float(k) for k in args.k.split(",")]
-    for name in args.subjects.split(","):
+    for name in filter(None, args.subjects.split(",")):
         # Frames spread over the default 90-frame motion.
         seq = SUBJECTS[name](n_frames=90)
         idx = np.linspace(10, 80, args.frames).astype(int)

@@ -305,12 +305,20 @@ def test_space_carving_removes_phantom_volume_and_keeps_the_solid(carving_scene)
     # Phantom farther than 1.5 voxels from the solid: the concavities' fill.
     deep = phantom & (ndimage.distance_transform_edt(~true) > 1.5)
     assert deep.sum() > 0.05 * true.sum()
-    assert (phantom & ~carved).sum() > 0.2 * phantom.sum()  # measured: 0.33
-    assert (deep & ~carved).sum() > 0.25 * deep.sum()  # measured: 0.40
-    assert (true & ~carved).sum() < 0.03 * true.sum()  # measured: 0.015
-    # A stricter test carves less.
+    assert (phantom & ~carved).sum() > 0.3 * phantom.sum()  # measured: 0.43
+    assert (deep & ~carved).sum() > 0.4 * deep.sum()  # measured: 0.56
+    # The true solid loses a little of its outer voxel layer (centres within a
+    # voxel of the surface: colour cannot place the surface closer) and
+    # next to nothing deeper.
+    eaten = true & ~carved
+    assert eaten.sum() < 0.07 * true.sum()  # measured: 0.046
+    assert (eaten & (ndimage.distance_transform_edt(true) > 1.5)).sum() < 0.01 * true.sum()
+    # A stricter test carves less; judging on all views (no view left out) at
+    # this low threshold runs away into the solid.
     strict = space_carve(hull, grid, cams, images, sigma, masks=masks, k=8.0).occupancy
     assert strict.sum() > carved.sum()
+    naive = space_carve(hull, grid, cams, images, sigma, masks=masks, robust=False).occupancy
+    assert (true & ~naive).sum() > 0.5 * true.sum()
 
 
 def test_space_carving_keeps_a_consistent_convex_solid():

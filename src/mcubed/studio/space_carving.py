@@ -20,7 +20,12 @@ compared with ``k²`` times the colour variance expected anyway, the variance
 of its pixels within each view (texture inside its footprint), never taken
 below the sensor noise variance (estimated from the images against the empty
 background, `estimate_noise`): the F ratio of a one-way analysis of variance
-with the views as groups. Nothing is tuned per data set.
+with the views as groups. For a voxel seen by three views or more, the
+smallest ratio over the view sets that leave one view out decides, so that one
+view whose pixels see past an occluding edge cannot carve a true surface voxel:
+such a wrong carve exposes voxels inside the subject, which see the real
+surface in front of them from different angles, look inconsistent in turn, and
+the hole deepens sweep after sweep. Nothing is tuned per data set.
 """
 
 from __future__ import annotations
@@ -37,11 +42,11 @@ from .raster import rasterize
 
 __all__ = ["CarvingResult", "estimate_noise", "mask_hull", "space_carve"]
 
-#: Default ``k``: carve when the F ratio exceeds k². Far above an F test's
-#: critical value because the pixels of a footprint are not independent samples
-#: (texture, and pixels that see past the edge of the real surface inside the
-#: voxel); `benchmarks/bench_carving.py` measures the trade-off.
-CONSISTENCY_K = 5.0
+#: Default ``k``: carve when the (leave-one-view-out) F ratio exceeds k². Above
+#: an F test's critical value because the pixels of a footprint are not
+#: independent samples (texture, and pixels that see past the edge of the real
+#: surface inside the voxel); `benchmarks/bench_carving.py` measures the trade-off.
+CONSISTENCY_K = 3.0
 #: A view judges a voxel only if the voxel owns at least this many of its pixels.
 MIN_PIXELS = 2
 
@@ -186,10 +191,21 @@ def _view_stats(cam: Camera, image: np.ndarray, mask: np.ndarray | None, verts: 
     return count, s1, s2
 
 
+def _f_ratio(views, pixels, total, weighted_sq, within, noise_std) -> np.ndarray:
+    """F ratio of a one-way analysis of variance of pixel colours, views as
+    groups, from per-voxel sums over the views (inf where undefined: < 2 views)."""
+    nv = np.asarray(views, dtype=float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        between = (weighted_sq - total ** 2 / np.maximum(pixels, 1.0)[:, None]).mean(axis=1) / (nv - 1.0)
+        within_var = within.mean(axis=1) / np.maximum(pixels - nv, 1.0)
+        ratio = np.maximum(between, 0.0) / (within_var + noise_std ** 2)
+    return np.where(nv >= 2, ratio, np.inf)
+
+
 def space_carve(
     occupancy: np.ndarray, grid: Grid, cameras: list[Camera], images: list[np.ndarray],
     noise_std: float, masks: list[np.ndarray] | None = None, k: float = CONSISTENCY_K,
-    min_pixels: int = MIN_PIXELS, max_sweeps: int | None = None,
+    min_pixels: int = MIN_PIXELS, max_sweeps: int | None = None, robust: bool = True,
 ) -> CarvingResult:
     """Carve photo-inconsistent voxels from a voxel set (e.g. a visual hull).
 
@@ -218,6 +234,11 @@ def space_carve(
     max_sweeps : int, optional
         Stop after this many sweeps (default: the grid's largest dimension,
         more than the deepest layer carving could reach).
+    robust : bool
+        For a voxel seen by three views or more, use the smallest F ratio of
+        the view sets that leave one view out, so that a single view whose
+        pixels mix the voxel's surface with one behind an occluding edge cannot
+        carve it (and start a hole that deepens sweep after sweep).
 
     Returns
     -------
@@ -240,32 +261,40 @@ def space_carve(
         slot = np.full(occ.size, -1, dtype=np.int64)
         slot[surface] = np.arange(surface.size)
         n = surface.size
-        views = np.zeros(n, dtype=np.int64)
-        pixels = np.zeros(n)  # N: pixels over all views
-        total = np.zeros((n, 3))  # Σ colour
-        weighted_sq = np.zeros((n, 3))  # Σ over views of pixels × squared view mean
-        within = np.zeros((n, 3))  # Σ over views of squared deviations from the view mean
         verts, tris = _face_mesh(vox, dirs, grid)
         normal = _DIRS[dirs].astype(float)
         centre = grid.to_world(np.stack(np.unravel_index(vox, grid.shape), axis=1) + 0.5 * normal)
         owner_of_face = slot[vox]
-        for cam, img, m in zip(cameras, imgs, sil):
-            count, s1, s2 = _view_stats(cam, img, m, verts, tris, centre, normal, owner_of_face, n)
-            ok = count >= min_pixels
-            c = count[ok][:, None].astype(float)
-            views[ok] += 1
-            pixels[ok] += c[:, 0]
-            total[ok] += s1[ok]
-            weighted_sq[ok] += s1[ok] ** 2 / c
-            within[ok] += np.maximum(s2[ok] - s1[ok] ** 2 / c, 0.0)
-        judged = views >= 2
-        nv, npx = views[judged].astype(float), pixels[judged]
-        # One-way analysis of variance of the pixel colours, views as groups.
-        between = (weighted_sq[judged] - total[judged] ** 2 / npx[:, None]).mean(axis=1) / (nv - 1.0)
-        within_var = within[judged].mean(axis=1) / np.maximum(npx - nv, 1.0)
-        ratio = np.maximum(between, 0.0) / (within_var + noise_std ** 2)
-        bad = ratio > k * k
-        carve = surface[judged][bad]
+        # Per view: whether it judges the voxel, its pixels, colour sum, pixels ×
+        # squared mean, and squared deviations from its mean.
+        n_v = len(cameras)
+        ok = np.zeros((n_v, n), dtype=bool)
+        cnt = np.zeros((n_v, n))
+        s1 = np.zeros((n_v, n, 3))
+        wsq = np.zeros((n_v, n, 3))
+        win = np.zeros((n_v, n, 3))
+        for i, (cam, img, m) in enumerate(zip(cameras, imgs, sil)):
+            count, sums, squares = _view_stats(cam, img, m, verts, tris, centre, normal, owner_of_face, n)
+            good = count >= min_pixels
+            c = count[good][:, None].astype(float)
+            ok[i] = good
+            cnt[i, good] = c[:, 0]
+            s1[i, good] = sums[good]
+            wsq[i, good] = sums[good] ** 2 / c
+            win[i, good] = np.maximum(squares[good] - sums[good] ** 2 / c, 0.0)
+        sums = [ok.sum(0), cnt.sum(0), s1.sum(0), wsq.sum(0), win.sum(0)]
+        ratio = _f_ratio(*sums, noise_std)
+        if robust:
+            # Leave each view out in turn and keep the most consistent verdict:
+            # one view that sees past an occluding edge does not carve a voxel.
+            for i in range(n_v):
+                sel = ok[i] & (sums[0] >= 3)
+                left = _f_ratio(sums[0][sel] - 1, sums[1][sel] - cnt[i, sel], sums[2][sel] - s1[i, sel],
+                                sums[3][sel] - wsq[i, sel], sums[4][sel] - win[i, sel], noise_std)
+                ratio[sel] = np.minimum(ratio[sel], left)
+        judged = sums[0] >= 2
+        bad = judged & (ratio > k * k)
+        carve = surface[bad]
         if carve.size == 0:
             break
         occ.ravel()[carve] = False
