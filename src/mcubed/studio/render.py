@@ -49,7 +49,8 @@ from .cameras import Camera, ring_cameras, write_cameras_json
 from .meshes import model_mesh, pose_mesh, vertex_normals
 from .raster import rasterize
 
-__all__ = ["StudioSubject", "mesh_subject", "model_subject", "render_studio", "studio_cameras"]
+__all__ = ["StudioSubject", "StudioSummary", "mesh_subject", "model_subject", "render_studio", "render_view",
+           "studio_cameras"]
 
 #: Default voxel size of the ground truth: the subject's frame-0 extent over this.
 VOXELS_PER_EXTENT = 96
