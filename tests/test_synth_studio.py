@@ -225,6 +225,33 @@ def test_rendering_is_deterministic_and_seeded(arm_studio, tmp_path):
     assert a["images/cam00/000000.png"] != b["images/cam00/000000.png"]
 
 
+def test_soft_shadow_darkens_only_the_floor_near_the_subject(arm_studio, tmp_path):
+    seq, subject, root, summary = arm_studio
+    shaded = tmp_path / "shaded"
+    render_studio(subject, shaded, n_cameras=3, size=(96, 72), shadow=True)
+    a, b = _digest(root), _digest(shaded)
+    for name in a:
+        if not name.startswith("images/"):
+            assert a[name] == b[name], name  # masks, backgrounds, ground truth unchanged
+    cams, _ = read_cameras_json(root / "cameras.json")
+    darker = 0
+    for c in cams:
+        for t in range(2):
+            plain = iio.imread(root / "images" / c.name / f"{t:06d}.png").astype(float)
+            dark = iio.imread(shaded / "images" / c.name / f"{t:06d}.png").astype(float)
+            mask = iio.imread(root / "masks" / c.name / f"{t:06d}.png") > 0
+            # Same noise draws: the subject is untouched, the rest only darkens.
+            assert np.array_equal(plain[mask], dark[mask])
+            diff = (plain - dark).mean(axis=2)
+            assert diff.min() >= -1.0
+            shadowed = diff > 8.0
+            darker += shadowed.sum()
+            # The shadow lies on the floor below the subject: under its silhouette's lowest rows.
+            if shadowed.any():
+                assert np.argwhere(shadowed)[:, 0].max() > np.argwhere(mask)[:, 0].min()
+    assert darker > 20
+
+
 def test_mesh_sequence_studio(tmp_path):
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
     shift = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.05]])

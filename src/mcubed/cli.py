@@ -694,6 +694,7 @@ examples:
   mcubed synth out/studio_walk --bvh ../shared/data/cmu_131_01_walk.bvh --frames 60
   mcubed synth out/studio_horse --mesh ../shared/data/horse_gallop_mesh_sequence.npz --up 1
   mcubed synth out/studio_again --subject quadruped --calibration out/studio_human/cameras.json
+  mcubed synth out/studio_shadow --subject human --shadow     # soft shadow on the floor
 
 OUT_DIR receives cameras.json, images/<cam>/<frame:06d>.png (colour),
 masks/<cam>/<frame:06d>.png (exact silhouettes), background/<cam>.png (the
@@ -750,6 +751,8 @@ def _add_synth_parser(sub, common) -> None:
                      help="world up axis of a BVH (default 1) or mesh (default 2)")
     syn.add_argument("--seed", type=_int_at_least(0), metavar="N", default=0,
                      help="seeds the sensor noise and a procedural subject's motion (default 0)")
+    syn.add_argument("--shadow", action="store_true",
+                     help="cast the subject's soft shadow on the floor (background/ stays unshadowed)")
     _add_output_flags(syn)
     syn.set_defaults(func=cmd_synth)
 
@@ -804,7 +807,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     s = render_studio(subject, out, cameras=cameras, n_cameras=args.cameras,
                       size=args.size or (640, 480), voxel_size=args.voxel_size, seed=args.seed,
-                      show_progress=not args.quiet)
+                      shadow=args.shadow, show_progress=not args.quiet)
     total = time.perf_counter() - start
     summary = {"output": str(out), "subject": subject.name, "cameras": s.cameras,
                "width": s.width, "height": s.height, "frames": s.frames,

@@ -45,7 +45,7 @@ from ..progress import progress
 from ..synth.model import SyntheticSequence
 from ..synth.voxelize import voxelize_model
 from ..voxelize import fit_grid_voxel_size, mesh_topology, voxelize_mesh
-from .cameras import Camera, ring_cameras, write_cameras_json
+from .cameras import Camera, look_at, ring_cameras, write_cameras_json
 from .meshes import model_mesh, pose_mesh, vertex_normals
 from .raster import rasterize
 
@@ -320,6 +320,52 @@ def _render_background(cam: Camera, st: _Studio) -> tuple[np.ndarray, np.ndarray
     return col.astype(np.float32), r.depth.astype(np.float32)
 
 
+def _floor_pixels(cam: Camera, st: _Studio) -> tuple[np.ndarray, np.ndarray]:
+    """Flat indices of the pixels that see the floor, and the floor points they see."""
+    r = rasterize(cam, st.vertices, st.faces)
+    m = r.mask.copy()
+    m[m] = st.kind[st.faces[r.triangle[m], 0]] == 0
+    return np.flatnonzero(m), r.interpolate(st.faces, st.vertices)[m]
+
+
+#: Soft-shadow blur (std) as a fraction of the subject's extent.
+_SHADOW_BLUR = 0.03
+
+
+def _shadow(subject: StudioSubject, vertices: np.ndarray, points: list[np.ndarray]) -> list[np.ndarray]:
+    """Soft shadow of the subject on floor points: 0 (lit) to 1 (fully shaded).
+
+    The subject is rasterised from far along the light direction (nearly
+    parallel projection) and its coverage blurred by a Gaussian of 3 % of its
+    extent; the floor lies below the subject, so coverage is shadow.
+    """
+    from scipy import ndimage
+
+    lo, hi = subject.bounds
+    target = 0.5 * (lo + hi)
+    rho = max(0.5 * float(np.linalg.norm(hi - lo)), 1e-6)
+    up_vec = np.eye(3)[subject.up]
+    light = _light(subject.up)
+    dist = 20.0 * rho
+    centre = target + dist * light
+    size = 256
+    f = 0.5 * size * dist / (2.0 * rho)  # ±2ρ across the image
+    K = np.array([[f, 0.0, (size - 1) / 2.0], [0.0, f, (size - 1) / 2.0], [0.0, 0.0, 1.0]])
+    R = look_at(centre, target, up_vec)
+    cam = Camera("light", K, np.zeros(5), R, -R @ centre, size, size)
+    cover = rasterize(cam, vertices, subject.faces).mask.astype(np.float64)
+    soft = ndimage.gaussian_filter(cover, _SHADOW_BLUR * subject.extent * f / dist)
+    out = []
+    for pts in points:
+        uv, _ = cam.project(pts)
+        ij = np.round(uv).astype(np.int64)
+        inside = np.all((ij >= 0) & (ij < size), axis=1)
+        s = np.zeros(len(pts))
+        s[inside] = soft[ij[inside, 1], ij[inside, 0]]
+        out.append(s)
+    return out
+
+
 def _noisy(image: np.ndarray, rng: np.random.Generator, std: float) -> np.ndarray:
     noisy = image + rng.normal(0.0, std, image.shape)
     return np.round(np.clip(noisy, 0.0, 1.0) * 255.0).astype(np.uint8)
@@ -360,7 +406,7 @@ class StudioSummary:
 def render_studio(
     subject: StudioSubject, out_dir: str | Path, cameras: list[Camera] | None = None,
     n_cameras: int = 8, size: tuple[int, int] = (640, 480), voxel_size: float | None = None,
-    seed: int = 0, noise: float = NOISE_STD, show_progress: bool = False,
+    seed: int = 0, noise: float = NOISE_STD, shadow: bool = False, show_progress: bool = False,
 ) -> StudioSummary:
     """Render a studio data set of a moving subject (layout: module docstring).
 
@@ -381,6 +427,9 @@ def render_studio(
         Seeds the sensor noise.
     noise : float
         Sensor noise standard deviation as a fraction of the intensity range.
+    shadow : bool
+        Cast the subject's soft shadow on the floor (the direct light blocked,
+        the ambient kept); the background images stay empty and unshadowed.
     show_progress : bool
 
     Returns
@@ -408,12 +457,22 @@ def render_studio(
             iio.imwrite(tmp / "background" / f"{cam.name}.png", _noisy(bg, rng, noise))
             (tmp / "images" / cam.name).mkdir(parents=True)
             (tmp / "masks" / cam.name).mkdir(parents=True)
+        floors = [_floor_pixels(cam, st) for cam in cameras] if shadow else []
+        # Shadowed floor keeps the ambient share of its light.
+        lit = _light(subject.up)[subject.up]
+        direct = (1.0 - _AMBIENT) * lit / (_AMBIENT + (1.0 - _AMBIENT) * lit)
         (tmp / "solid").mkdir()
         labels, offsets = [], [0]
         for t in progress(range(subject.n_frames), "synth", show_progress):
             verts, normals = subject.frame(t)
+            shades = _shadow(subject, verts, [p for _, p in floors]) if shadow else []
             for i, cam in enumerate(cameras):
-                col, mask = render_view(cam, subject, verts, normals, *backgrounds[i], n_bodies)
+                bg, bg_depth = backgrounds[i]
+                if shadow:
+                    bg = bg.copy()
+                    flat = bg.reshape(-1, 3)
+                    flat[floors[i][0]] *= (1.0 - direct * shades[i])[:, None].astype(np.float32)
+                col, mask = render_view(cam, subject, verts, normals, bg, bg_depth, n_bodies)
                 rng = np.random.default_rng((seed, 1, t, i))
                 iio.imwrite(tmp / "images" / cam.name / f"{t:06d}.png", _noisy(col, rng, noise))
                 iio.imwrite(tmp / "masks" / cam.name / f"{t:06d}.png", mask.astype(np.uint8) * 255)
