@@ -130,10 +130,12 @@ def rasterize(
     zf = z[f]
     uvf = uv[f]  # [F, 3, 2]
     keep = np.all(zf > near, axis=1) & np.all(np.isfinite(uvf), axis=(1, 2))
-    # Pixel-centre bounding boxes, clipped to the image (non-finite uv: culled).
+    # The pixel centres inside each bounding box, clipped to the image: a small
+    # triangle between pixel centres has none and is dropped here (non-finite
+    # uv: culled above).
     uvf = np.where(np.isfinite(uvf), uvf, 0.0)
-    lo = np.maximum(np.floor(uvf.min(axis=1)).astype(np.int64), 0)
-    hi = np.minimum(np.ceil(uvf.max(axis=1)).astype(np.int64), [w - 1, h - 1])
+    lo = np.maximum(np.ceil(uvf.min(axis=1)).astype(np.int64), 0)
+    hi = np.minimum(np.floor(uvf.max(axis=1)).astype(np.int64), [w - 1, h - 1])
     keep &= np.all(hi >= lo, axis=1)
     # Signed double area: orient every triangle counter-clockwise in (u, v).
     e1 = uvf[:, 1] - uvf[:, 0]
