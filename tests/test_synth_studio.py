@@ -15,8 +15,8 @@ from mcubed.groundtruth import GroundTruth
 from mcubed.mesh_files import MeshSequence
 from mcubed.studio.cameras import Camera, read_cameras_json, ring_cameras
 from mcubed.studio.raster import rasterize
-from mcubed.studio.render import (NOISE_STD, _noisy, _render_background, _studio, mesh_subject,
-                                  model_subject, render_studio, render_view, studio_cameras)
+from mcubed.studio.render import (NOISE_STD, StudioRenderer, mesh_subject, model_subject,
+                                  render_studio, studio_cameras)
 from mcubed.studio.space_carving import estimate_noise, mask_hull, space_carve
 from mcubed.synth.model import ArticulatedModel, Primitive, SyntheticSequence
 from mcubed.synth.subjects import SUBJECTS
@@ -218,6 +218,12 @@ def test_rendering_is_deterministic_and_seeded(arm_studio, tmp_path):
     again = tmp_path / "again"
     render_studio(subject, again, n_cameras=3, size=(96, 72))
     assert _digest(root) == _digest(again)
+    # One frame rendered alone is that frame of the sequence.
+    cams, _ = read_cameras_json(root / "cameras.json")
+    images, masks = StudioRenderer(subject, cams).frame(1)
+    for c, img, m in zip(cams, images, masks):
+        assert np.array_equal(img, iio.imread(root / "images" / c.name / "000001.png"))
+        assert np.array_equal(m, iio.imread(root / "masks" / c.name / "000001.png") > 0)
     other = tmp_path / "other"
     render_studio(subject, other, n_cameras=3, size=(96, 72), seed=1)
     a, b = _digest(root), _digest(other)
@@ -299,16 +305,9 @@ def carving_scene():
     seq = SyntheticSequence(seq.model, seq.body_transforms[3:4], seq.fps)
     subject = model_subject(seq)
     cams = studio_cameras(subject, 5, 320, 240)
-    st = _studio(subject, cams)
-    verts, normals = subject.frame(0)
-    rng = np.random.default_rng(0)
-    images, masks, backgrounds = [], [], []
-    for c in cams:
-        bg, bg_depth = _render_background(c, st)
-        col, m = render_view(c, subject, verts, normals, bg, bg_depth, seq.model.n_bodies)
-        images.append(_noisy(col, rng, NOISE_STD))
-        masks.append(m)
-        backgrounds.append(_noisy(bg, rng, NOISE_STD))
+    renderer = StudioRenderer(subject, cams)
+    images, masks = renderer.frame(0)
+    backgrounds = renderer.backgrounds()
     grid = fit_grid_voxel_size(*subject.bounds, subject.extent / 48, margin=0.05)
     true, _ = voxelize_model(seq.model, seq.body_transforms[0], grid)
     return cams, images, masks, backgrounds, grid, true
@@ -338,7 +337,7 @@ def test_space_carving_removes_phantom_volume_and_keeps_the_solid(carving_scene)
     # voxel of the surface: colour cannot place the surface closer) and
     # next to nothing deeper.
     eaten = true & ~carved
-    assert eaten.sum() < 0.07 * true.sum()  # measured: 0.046
+    assert eaten.sum() < 0.07 * true.sum()  # measured: 0.045
     assert (eaten & (ndimage.distance_transform_edt(true) > 1.5)).sum() < 0.01 * true.sum()
     # A stricter test carves less; judging on all views (no view left out) at
     # this low threshold runs away into the solid.
@@ -356,15 +355,7 @@ def test_space_carving_keeps_a_consistent_convex_solid():
     ball = SyntheticSequence(model, np.eye(4)[None, None], 25.0)
     subject = model_subject(ball)
     cams = studio_cameras(subject, 4, 160, 120)
-    st = _studio(subject, cams)
-    verts, normals = subject.frame(0)
-    rng = np.random.default_rng(1)
-    images, masks = [], []
-    for c in cams:
-        bg, bg_depth = _render_background(c, st)
-        col, m = render_view(c, subject, verts, normals, bg, bg_depth, 1)
-        images.append(_noisy(col, rng, NOISE_STD))
-        masks.append(m)
+    images, masks = StudioRenderer(subject, cams, seed=1).frame(0)
     grid = fit_grid_voxel_size(*subject.bounds, subject.extent / 24, margin=0.05)
     true, _ = voxelize_model(model, np.eye(4)[None], grid)
     hull = mask_hull(grid, cams, masks)

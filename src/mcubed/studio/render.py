@@ -49,7 +49,7 @@ from .cameras import Camera, look_at, ring_cameras, write_cameras_json
 from .meshes import model_mesh, pose_mesh, vertex_normals
 from .raster import rasterize
 
-__all__ = ["StudioSubject", "StudioSummary", "mesh_subject", "model_subject", "render_studio", "render_view",
+__all__ = ["StudioRenderer", "StudioSubject", "StudioSummary", "mesh_subject", "model_subject", "render_studio", "render_view",
            "studio_cameras"]
 
 #: Default voxel size of the ground truth: the subject's frame-0 extent over this.
@@ -388,6 +388,65 @@ def render_view(cam: Camera, subject: StudioSubject, vertices: np.ndarray, norma
     return col, mask
 
 
+# --------------------------------------------------------------------------- frames
+class StudioRenderer:
+    """A subject in the studio seen by calibrated cameras, frame by frame.
+
+    The static studio (floor, wall) is rendered once per camera on creation;
+    `frame` then renders the subject over it. Noise is drawn from generators
+    seeded by (``seed``, image kind, frame, camera), so any frame can be
+    rendered alone and is identical to the same frame of a whole sequence.
+
+    Parameters
+    ----------
+    subject : StudioSubject
+    cameras : list of Camera
+    seed : int
+        Seeds the sensor noise.
+    noise : float
+        Sensor noise standard deviation as a fraction of the intensity range.
+    shadow : bool
+        Cast the subject's soft shadow on the floor (the direct light blocked,
+        the ambient kept); the background images stay empty and unshadowed.
+    """
+
+    def __init__(self, subject: StudioSubject, cameras: list[Camera], seed: int = 0,
+                 noise: float = NOISE_STD, shadow: bool = False):
+        self.subject = subject
+        self.cameras = list(cameras)
+        self.seed = int(seed)
+        self.noise = float(noise)
+        self.shadow = bool(shadow)
+        self._n_bodies = int(subject.body.max()) + 1
+        st = _studio(subject, self.cameras)
+        self._backgrounds = [_render_background(cam, st) for cam in self.cameras]
+        self._floors = [_floor_pixels(cam, st) for cam in self.cameras] if shadow else []
+        # Shadowed floor keeps the ambient share of its light.
+        lit = _light(subject.up)[subject.up]
+        self._direct = (1.0 - _AMBIENT) * lit / (_AMBIENT + (1.0 - _AMBIENT) * lit)
+
+    def backgrounds(self) -> list[np.ndarray]:
+        """The empty studio seen by each camera, with noise [H, W, 3] uint8."""
+        return [_noisy(bg, np.random.default_rng((self.seed, 2, i)), self.noise)
+                for i, (bg, _) in enumerate(self._backgrounds)]
+
+    def frame(self, t: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Colour images [H, W, 3] uint8 and exact silhouettes [H, W] bool of frame ``t``."""
+        verts, normals = self.subject.frame(t)
+        shades = _shadow(self.subject, verts, [p for _, p in self._floors]) if self.shadow else []
+        images, masks = [], []
+        for i, cam in enumerate(self.cameras):
+            bg, bg_depth = self._backgrounds[i]
+            if self.shadow:
+                bg = bg.copy()
+                flat = bg.reshape(-1, 3)
+                flat[self._floors[i][0]] *= (1.0 - self._direct * shades[i])[:, None].astype(np.float32)
+            col, mask = render_view(cam, self.subject, verts, normals, bg, bg_depth, self._n_bodies)
+            images.append(_noisy(col, np.random.default_rng((self.seed, 1, t, i)), self.noise))
+            masks.append(mask)
+        return images, masks
+
+
 # --------------------------------------------------------------------------- writing
 @dataclass
 class StudioSummary:
@@ -428,8 +487,7 @@ def render_studio(
     noise : float
         Sensor noise standard deviation as a fraction of the intensity range.
     shadow : bool
-        Cast the subject's soft shadow on the floor (the direct light blocked,
-        the ambient kept); the background images stay empty and unshadowed.
+        Cast the subject's soft shadow on the floor (`StudioRenderer`).
     show_progress : bool
 
     Returns
@@ -443,38 +501,21 @@ def render_studio(
         voxel_size = subject.extent / VOXELS_PER_EXTENT
     lo, hi = subject.bounds
     grid = fit_grid_voxel_size(lo, hi, voxel_size, margin=0.05, fps=subject.fps, up=subject.up)
-    n_bodies = int(subject.body.max()) + 1
-    st = _studio(subject, cameras)
+    renderer = StudioRenderer(subject, cameras, seed=seed, noise=noise, shadow=shadow)
     out_dir = Path(out_dir)
     with atomic_directory(out_dir) as tmp:
         write_cameras_json(tmp / "cameras.json", cameras, subject.up)
-        backgrounds = []
-        for i, cam in enumerate(cameras):
-            bg, bg_depth = _render_background(cam, st)
-            backgrounds.append((bg, bg_depth))
-            rng = np.random.default_rng((seed, 2, i))
-            (tmp / "background").mkdir(exist_ok=True)
-            iio.imwrite(tmp / "background" / f"{cam.name}.png", _noisy(bg, rng, noise))
+        (tmp / "background").mkdir()
+        for cam, bg in zip(cameras, renderer.backgrounds()):
+            iio.imwrite(tmp / "background" / f"{cam.name}.png", bg)
             (tmp / "images" / cam.name).mkdir(parents=True)
             (tmp / "masks" / cam.name).mkdir(parents=True)
-        floors = [_floor_pixels(cam, st) for cam in cameras] if shadow else []
-        # Shadowed floor keeps the ambient share of its light.
-        lit = _light(subject.up)[subject.up]
-        direct = (1.0 - _AMBIENT) * lit / (_AMBIENT + (1.0 - _AMBIENT) * lit)
         (tmp / "solid").mkdir()
         labels, offsets = [], [0]
         for t in progress(range(subject.n_frames), "synth", show_progress):
-            verts, normals = subject.frame(t)
-            shades = _shadow(subject, verts, [p for _, p in floors]) if shadow else []
-            for i, cam in enumerate(cameras):
-                bg, bg_depth = backgrounds[i]
-                if shadow:
-                    bg = bg.copy()
-                    flat = bg.reshape(-1, 3)
-                    flat[floors[i][0]] *= (1.0 - direct * shades[i])[:, None].astype(np.float32)
-                col, mask = render_view(cam, subject, verts, normals, bg, bg_depth, n_bodies)
-                rng = np.random.default_rng((seed, 1, t, i))
-                iio.imwrite(tmp / "images" / cam.name / f"{t:06d}.png", _noisy(col, rng, noise))
+            images, masks = renderer.frame(t)
+            for cam, img, mask in zip(cameras, images, masks):
+                iio.imwrite(tmp / "images" / cam.name / f"{t:06d}.png", img)
                 iio.imwrite(tmp / "masks" / cam.name / f"{t:06d}.png", mask.astype(np.uint8) * 255)
             occ, lab = subject.solid(t, grid)
             np.save(tmp / "solid" / f"{t:06d}.npy", occ)
