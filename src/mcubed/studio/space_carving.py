@@ -127,20 +127,29 @@ def mask_hull(grid: Grid, cameras: list[Camera], masks: list[np.ndarray], dilate
     hull contains the subject's voxels). For tests and benchmarks of carving; the
     studio reader's exact hull does the real work.
     """
-    idx = np.indices(grid.shape).reshape(3, -1).T
-    keep = np.ones(len(idx), dtype=bool)
-    for cam, m in zip(cameras, masks):
+    sil = []
+    for m in masks:
         mm = np.asarray(m) > 0
-        if dilate > 0:
-            mm = ndimage.binary_dilation(mm, iterations=dilate)
-        pts = grid.to_world(idx[keep])
-        uv, z = cam.project(pts)
-        ij = np.round(uv).astype(np.int64)
-        inside = (z > 0) & (ij[:, 0] >= 0) & (ij[:, 0] < cam.width) & (ij[:, 1] >= 0) & (ij[:, 1] < cam.height)
-        ok = np.zeros(len(pts), dtype=bool)
-        ok[inside] = mm[ij[inside, 1], ij[inside, 0]]
-        keep[np.flatnonzero(keep)[~ok]] = False
-    return keep.reshape(grid.shape)
+        sil.append(ndimage.binary_dilation(mm, iterations=dilate) if dilate > 0 else mm)
+    out = np.zeros(grid.shape, dtype=bool)
+    ny, nz = grid.shape[1:]
+    jk = np.indices((ny, nz)).reshape(2, -1).T
+    for i in range(grid.shape[0]):  # one slab at a time: memory stays O(Y × Z)
+        idx = np.column_stack([np.full(len(jk), i), jk])
+        keep = np.ones(len(idx), dtype=bool)
+        for cam, mm in zip(cameras, sil):
+            live = np.flatnonzero(keep)
+            if live.size == 0:
+                break
+            uv, z = cam.project(grid.to_world(idx[live]))
+            ij = np.round(uv).astype(np.int64)
+            inside = ((z > 0) & (ij[:, 0] >= 0) & (ij[:, 0] < cam.width)
+                      & (ij[:, 1] >= 0) & (ij[:, 1] < cam.height))
+            ok = np.zeros(live.size, dtype=bool)
+            ok[inside] = mm[ij[inside, 1], ij[inside, 0]]
+            keep[live[~ok]] = False
+        out[i] = keep.reshape(ny, nz)
+    return out
 
 
 def _surface_faces(occ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
