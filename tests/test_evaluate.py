@@ -349,3 +349,21 @@ def test_correspondence_bodies_find_the_rigid_parts_of_vertex_paths():
     shifted = correspondence_bodies(vertices, transforms, occupied, (occupied[:, 0] >= 13).astype(int), grid)
     assert shifted["recovered_segmentation_error"] > 1.0  # wrong parts cannot be made rigid
     assert shifted["correspondence_error"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_a_result_on_another_grid_compares_joints_not_labels():
+    """A studio run labels the voxels of its visual hull, on a grid of its own."""
+    gt = make_gt()
+    res = as_result(gt)
+    res.update(origin=np.asarray(gt.origin) + 0.013, voxel_size=np.float64(gt.voxel_size),
+               grid_shape=np.array([70, 60, 64]),
+               voxel_labels=np.zeros(7, np.int16), voxel_label_offsets=np.r_[0, np.full(gt.n_frames, 7)])
+    ev = evaluate(res, gt)
+    assert ev.n_found == 5 and ev.mean_error_voxels == pytest.approx(0, abs=1e-12)
+    assert ev.f_measure is None and "70×60×64" in ev.segmentation_note
+    text = format_evaluation(ev)
+    assert "not compared" in text and "purity" not in text
+    # On the same grid, labels are compared (and must then match the voxels).
+    res.update(origin=np.asarray(gt.origin), grid_shape=np.asarray(gt.grid_shape))
+    with pytest.raises(InputError, match="voxels"):
+        evaluate(res, gt)

@@ -330,7 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _add_voxel_flags(p: argparse.ArgumentParser) -> None:
     from .inputs import DEFAULT_RESOLUTION
 
-    g = p.add_argument_group("meshes and point clouds")
+    g = p.add_argument_group("meshes, point clouds and camera studios")
     g.add_argument("--voxel-size", type=_positive, metavar="S",
                    help="voxel edge in the input's world units (default: the longest extent "
                         "over all frames / --resolution)")
@@ -631,6 +631,8 @@ def _add_carve_parser(sub, common) -> None:
     carve.add_argument("--resolution", type=_int_at_least(8, 2048), metavar="N",
                        default=DEFAULT_RESOLUTION,
                        help=f"voxels along the longest axis of a fitted grid (default {DEFAULT_RESOLUTION})")
+    carve.add_argument("--voxel-size", type=_positive, metavar="S",
+                       help="instead: the voxel edge of a fitted grid, in the cameras' world units")
     carve.add_argument("--masks-out", metavar="DIR",
                        help="also write the silhouettes as DIR/<camera>/<frame>.png")
     carve.add_argument("--quiet", "-q", action="store_true", help="print nothing")
@@ -661,7 +663,8 @@ def cmd_carve(args: argparse.Namespace) -> int:
     if grid is not None:
         grid = parse_grid(args.grid, studio.fps, studio.up)
     start = time.perf_counter()
-    summary = write_carved(studio, out, CarveOptions(grid=grid, resolution=args.resolution),
+    summary = write_carved(studio, out, CarveOptions(grid=grid, resolution=args.resolution,
+                                                        voxel_size=args.voxel_size),
                            masks_out=masks_out, show_progress=not args.quiet)
     seconds = time.perf_counter() - start
     if not args.quiet:

@@ -99,6 +99,7 @@ class Evaluation:
     n_voxels: int = 0
     unassigned_fraction: float | None = None
     n_pred_bodies: int | None = None
+    segmentation_note: str | None = None
     n_true_bodies: int = 0
     n_gt_bodies: int = 0
     merged_bodies: list[list[str]] = field(default_factory=list)
@@ -125,6 +126,7 @@ class _Result:
     body_names: list[str] | None
     voxel_labels: np.ndarray | None
     voxel_label_offsets: np.ndarray | None
+    grid: tuple[np.ndarray, float, tuple[int, int, int]] | None = None  # origin, voxel size, shape
 
 
 def _load_result(result) -> _Result:
@@ -170,7 +172,27 @@ def _load_result(result) -> _Result:
         if not np.issubdtype(labels.dtype, np.integer):
             raise InputError(source, f"voxel_labels must be integers, got {labels.dtype}")
     body_names = [str(n) for n in np.asarray(data["body_names"]).reshape(-1)] if "body_names" in data else None
-    return _Result(source, names, parents, pos, body_names, labels, offsets)
+    grid = None
+    if all(k in data for k in ("origin", "voxel_size", "grid_shape")):
+        try:
+            origin = np.asarray(data["origin"], dtype=float).reshape(3)
+            size = float(np.asarray(data["voxel_size"]))
+            shape = tuple(int(n) for n in np.asarray(data["grid_shape"]).reshape(3))
+        except (TypeError, ValueError):
+            raise InputError(source, "origin, voxel_size or grid_shape has the wrong type or size") from None
+        if not (np.all(np.isfinite(origin)) and np.isfinite(size) and size > 0 and min(shape) > 0):
+            raise InputError(source, "origin, voxel_size or grid_shape is not a valid grid")
+        grid = (origin, size, shape)
+    return _Result(source, names, parents, pos, body_names, labels, offsets, grid)
+
+
+def _same_grid(res: _Result, gt: GroundTruth) -> bool:
+    if res.grid is None:
+        return True  # nothing to compare: the labels must then follow the truth's voxels
+    origin, size, shape = res.grid
+    return (tuple(shape) == tuple(int(n) for n in gt.grid_shape)
+            and np.allclose(origin, gt.origin, rtol=0, atol=1e-6 * size)
+            and abs(size - float(gt.voxel_size)) <= 1e-9 * size)
 
 
 # --------------------------------------------------------------------------- joints
@@ -424,7 +446,15 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0) -> Evaluati
     purity = coverage = f = unassigned = None
     n_vox = 0
     n_pred_bodies = len(res.body_names) if res.body_names is not None else None
-    if res.voxel_labels is not None:
+    segmentation_note = None
+    if res.voxel_labels is not None and not _same_grid(res, gt):
+        # A result on another grid (a studio's visual hull) labels other voxels:
+        # its joints compare, its labels do not.
+        origin, size, shape = res.grid
+        segmentation_note = (f"not compared: the result is on a {'×'.join(map(str, shape))} grid of "
+                             f"{size:g}, the ground truth on "
+                             f"{'×'.join(str(int(n)) for n in gt.grid_shape)} of {float(gt.voxel_size):g}")
+    elif res.voxel_labels is not None:
         if res.voxel_labels.size != gt.voxel_labels.size:
             raise InputError(
                 res.source, f"result labels {res.voxel_labels.size} voxels, ground truth {gt.voxel_labels.size}"
@@ -473,6 +503,7 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0) -> Evaluati
         n_voxels=n_vox,
         unassigned_fraction=unassigned,
         n_pred_bodies=n_pred_bodies,
+        segmentation_note=segmentation_note,
         n_true_bodies=n_true,
         n_gt_bodies=int(groups.size),
         merged_bodies=merged,
@@ -559,17 +590,22 @@ def format_evaluation(ev: Evaluation) -> str:
                 f"{'yes' if r.found else 'NO'}"
             )
         lines.append("  (* key joint; error = mean over frames, voxels)")
+    bodies = (f"  bodies        {_f(ev.n_pred_bodies, 'd')} predicted, {ev.n_true_bodies} true"
+              + (f" (from {ev.n_gt_bodies}; rigidly attached merged: "
+                 + "; ".join("+".join(g) for g in ev.merged_bodies) + ")" if ev.merged_bodies else ""))
+    lines += ["", "Segmentation (all occupied voxels of all frames)"]
+    if ev.segmentation_note:
+        lines += [f"  {ev.segmentation_note}", bodies]
+    else:
+        lines += [
+            f"  purity        {_f(ev.purity, '.4f')}",
+            f"  coverage      {_f(ev.coverage, '.4f')}",
+            f"  F             {_f(ev.f_measure, '.4f')}",
+            f"  unassigned    {_f(None if ev.unassigned_fraction is None else 100 * ev.unassigned_fraction, '.2f', ' %')}"
+            f" of {ev.n_voxels} voxels",
+            bodies,
+        ]
     lines += [
-        "",
-        "Segmentation (all occupied voxels of all frames)",
-        f"  purity        {_f(ev.purity, '.4f')}",
-        f"  coverage      {_f(ev.coverage, '.4f')}",
-        f"  F             {_f(ev.f_measure, '.4f')}",
-        f"  unassigned    {_f(None if ev.unassigned_fraction is None else 100 * ev.unassigned_fraction, '.2f', ' %')}"
-        f" of {ev.n_voxels} voxels",
-        f"  bodies        {_f(ev.n_pred_bodies, 'd')} predicted, {ev.n_true_bodies} true"
-        + (f" (from {ev.n_gt_bodies}; rigidly attached merged: "
-           + "; ".join("+".join(g) for g in ev.merged_bodies) + ")" if ev.merged_bodies else ""),
         "",
         "Bone lengths (coefficient of variation over frames)",
         f"  result        median {_f(ev.bone_cv_median_pct, '.2f', ' %')}, max {_f(ev.bone_cv_max_pct, '.2f', ' %')}",

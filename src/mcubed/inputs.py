@@ -159,7 +159,7 @@ def open_input(path: str | Path, options: VoxelOptions | None = None,
     if kind == "studio":
         from .studio.hull_sequence import CarveOptions, studio_volumes
 
-        return studio_volumes(path, CarveOptions(resolution=options.resolution))
+        return studio_volumes(path, CarveOptions(resolution=options.resolution, voxel_size=options.voxel_size))
     raise ValueError(f"unknown input kind {kind!r} (one of {', '.join(INPUT_KINDS)})")
 
 

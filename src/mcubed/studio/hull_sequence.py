@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, McubedError, ParameterError
-from ..volumes import DEFAULT_FPS, Grid, VolumeSequence, make_grid
+from ..volumes import DEFAULT_FPS, MAX_VOXELS_PER_FRAME, Grid, VolumeSequence, make_grid
 from .cameras import Camera
 from .dataset import Studio, open_studio
 from .silhouettes import STATS_FRAMES, BackgroundModel, SilhouetteOptions, sample_indices, silhouette
@@ -51,6 +51,8 @@ class CarveOptions:
         The grid to carve on (None: fitted to the subject).
     resolution : int
         Voxels along the longest axis of a fitted grid.
+    voxel_size : float or None
+        Instead: the voxel edge of a fitted grid, in world units.
     bounds_frames : int
         Frames sampled to fit the grid.
     silhouettes : SilhouetteOptions
@@ -58,6 +60,7 @@ class CarveOptions:
 
     grid: Grid | None = None
     resolution: int = DEFAULT_RESOLUTION
+    voxel_size: float | None = None
     bounds_frames: int = 10
     silhouettes: SilhouetteOptions = field(default_factory=SilhouetteOptions)
 
@@ -102,9 +105,9 @@ def common_view_box(cameras: list[Camera]) -> tuple[np.ndarray, np.ndarray]:
     return point - half, point + half
 
 
-def _box_grid(lo, hi, resolution: int, fps: float, up: int) -> Grid:
+def _box_grid(lo, hi, resolution: int, fps: float, up: int, voxel_size: float | None = None) -> Grid:
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    size = float(np.max(hi - lo)) / resolution
+    size = voxel_size if voxel_size is not None else float(np.max(hi - lo)) / resolution
     shape = np.maximum(np.ceil((hi - lo) / size).astype(int), 1)
     origin = 0.5 * (lo + hi) - 0.5 * (shape - 1) * size
     return make_grid(tuple(int(n) for n in shape), origin, size, fps, up)
@@ -182,7 +185,11 @@ class StudioCarver:
             lo = grid.to_world(ijk.min(axis=0) - 1.0)
             hi = grid.to_world(ijk.max(axis=0) + 1.0)
         pad = MARGIN * float(np.max(hi - lo))
-        return _box_grid(lo - pad, hi + pad, self.options.resolution, st.fps, st.up)
+        grid = _box_grid(lo - pad, hi + pad, self.options.resolution, st.fps, st.up, self.options.voxel_size)
+        if int(np.prod(grid.shape)) > MAX_VOXELS_PER_FRAME:
+            raise ParameterError(f"a {'×'.join(map(str, grid.shape))} grid is too large; "
+                                 f"choose a larger voxel size")
+        return grid
 
 
 class CarvedFrames:
