@@ -624,3 +624,23 @@ def test_damaged_studios_fail_cleanly(studio_dir, tmp_path):
             outcomes.add("refused")
         shutil.rmtree(work)
     assert "refused" in outcomes
+
+
+def test_a_brighter_subject_of_the_walls_hue_is_not_a_highlight():
+    """A lighter subject before a dark wall of a similar hue (the synthetic
+    studio's dark wall behind a teal shirt) brightens it by more than a studio's
+    fixed lights ever do: foreground, not a highlight."""
+    rng = np.random.default_rng(3)
+    h, w = 120, 160
+    wall = np.empty((h, w, 3), np.float32)
+    wall[:] = (31, 34, 46)
+    truth = np.zeros((h, w), bool)
+    truth[30:90, 60:100] = True
+    def shot(seed):
+        img = wall.copy()
+        img[truth] = wall[truth] * 1.6  # same chromaticity, 60 % brighter
+        return np.clip(img + np.random.default_rng(seed).normal(0, 3, img.shape), 0, 255).astype(np.uint8)
+    bg = np.clip(wall + rng.normal(0, 3, wall.shape), 0, 255).astype(np.uint8)
+    model = BackgroundModel.fit([shot(s) for s in range(4)], bg)
+    mask = silhouette(shot(9), model)
+    assert (mask & truth).sum() / (mask | truth).sum() > 0.97

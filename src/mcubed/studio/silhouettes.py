@@ -10,9 +10,11 @@ noise σ. Noise moves a background pixel a little in both; a shadow darkens it
 
 * foreground if CD is beyond the noise, or if its brightness changed beyond
   what lighting does: darker than ``shadow_min_brightness`` times the
-  background, or brighter than its inverse;
-* background otherwise (noise, a shadow, or a highlight as Horprasert et al.
-  call a brightening of unchanged chromaticity).
+  background, or brighter than ``highlight_max_brightness`` times it (by
+  default 1.25: fixed studio lights hardly brighten the background when a
+  subject walks in);
+* background otherwise (noise, a shadow, or, if allowed, a highlight as
+  Horprasert et al. call a brightening of unchanged chromaticity).
 
 So a subject of the background's own hue is found only where it is much darker
 or brighter than the background: a limit of every colour-based subtraction.
@@ -25,7 +27,7 @@ spreads count as "beyond the noise". Without a background image the
 background is learnt: the per-pixel temporal median of a bounded sample of
 frames (the subject must move, or the median keeps it).
 
-The raw mask is cleaned morphologically (opening then closing with a disc
+The raw mask is cleaned morphologically (closing then opening with a disc
 whose radius is a fraction of the image diagonal), components smaller than a
 fraction of the image are dropped and holes smaller than that are filled.
 """
@@ -68,8 +70,13 @@ class SilhouetteOptions:
         brightness change exceeds this many times the camera's noise spread.
     shadow_min_brightness : float
         The darkest a shadow makes the background, as a fraction of its
-        brightness (and the inverse: the brightest a highlight makes it);
-        darker or brighter pixels of unchanged chromaticity are foreground.
+        brightness; darker pixels of unchanged chromaticity are foreground.
+    highlight_max_brightness : float
+        The brightest lighting makes the background, the same way. Under a
+        studio's fixed lights the subject shades the background but hardly
+        lights it, and a bright subject before a dark wall of a similar hue
+        would pass for a highlight; the 25 % allowed cover a learnt
+        background, whose median may hold some of the subject's shadow.
     sample_frames : int
         Frames sampled (evenly over the sequence) to learn a background and
         the noise statistics.
@@ -82,6 +89,7 @@ class SilhouetteOptions:
 
     noise_factor: float = 4.0
     shadow_min_brightness: float = 0.4
+    highlight_max_brightness: float = 1.25
     sample_frames: int = 25
     smoothing_fraction: float = 0.0025
     min_area_fraction: float = 2e-4
@@ -94,6 +102,9 @@ class SilhouetteOptions:
         if not 0.0 < self.shadow_min_brightness < 1.0:
             raise ParameterError("shadow_min_brightness must be between 0 and 1, "
                                  f"not {self.shadow_min_brightness}")
+        if not self.highlight_max_brightness >= 1.0:
+            raise ParameterError("highlight_max_brightness must be at least 1, "
+                                 f"not {self.highlight_max_brightness}")
         if self.sample_frames < 1:
             raise ParameterError(f"sample_frames must be at least 1, not {self.sample_frames}")
         if not (0.0 <= self.smoothing_fraction < 0.1 and 0.0 <= self.min_area_fraction < 0.5):
@@ -203,7 +214,7 @@ def subtract_background(image: np.ndarray, model: BackgroundModel,
     noise_only = np.abs(beta) <= k * model.brightness_scale
     # Same chromaticity, brightness changed within what lighting does: a shadow
     # (darker) or a highlight (brighter, up to the inverse factor).
-    lit = (alpha >= options.shadow_min_brightness) & (alpha <= 1.0 / options.shadow_min_brightness)
+    lit = (alpha >= options.shadow_min_brightness) & (alpha <= options.highlight_max_brightness)
     shadow = ~changed_colour & ~noise_only & lit & (alpha < 1.0)
     foreground = changed_colour | (~noise_only & ~lit)
     return foreground, shadow
@@ -218,10 +229,14 @@ def clean_mask(mask: np.ndarray, options: SilhouetteOptions = SilhouetteOptions(
     r = int(round(options.smoothing_fraction * np.hypot(h, w)))
     if r > 0:
         disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, disc)
-        # Closing near the border: pad so that the border does not erode the subject.
+        # Closing first: where the subject is close to the background's colour
+        # its pixels pass the test only here and there, and an opening first
+        # would remove them; a silhouette missing a limb loses it from the
+        # visual hull, while a speck too many is carved away by the other views.
+        # Padded so that the border does not erode the subject.
         m = cv2.morphologyEx(cv2.copyMakeBorder(m, r, r, r, r, cv2.BORDER_REPLICATE),
                              cv2.MORPH_CLOSE, disc)[r:-r, r:-r]
+        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, disc)
     min_area = options.min_area_fraction * h * w
     m = _drop_small(m, min_area)
     # Holes: background components not touching the border, filled when small.
