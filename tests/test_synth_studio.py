@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import shutil
 
 import imageio.v3 as iio
 import numpy as np
@@ -392,3 +393,24 @@ def test_synth_real_recordings(kind, tmp_path):
             assert 0.01 < m.mean() < 0.5
     if kind == "--bvh":
         assert gt.joint_positions.shape[1] > 10 and gt.frame_labels(0).min() >= 0
+
+
+def test_carve_command_space_carving(tmp_path):
+    """`mcubed carve --space-carving`: silhouettes from the images, the exact hull,
+    then colour consistency; the carved volume lies within the hull."""
+    from mcubed.cli import main
+    from mcubed.volumes import open_volumes
+
+    seq = SUBJECTS["quadruped"](n_frames=4)
+    seq = SyntheticSequence(seq.model, seq.body_transforms[2:4], seq.fps)
+    studio = tmp_path / "studio"
+    render_studio(model_subject(seq), studio, n_cameras=5, size=(240, 180))
+    shutil.rmtree(studio / "masks")  # silhouettes by background subtraction
+    args = ["carve", str(studio), "--resolution", "48", "-q"]
+    assert main(args + ["-o", str(tmp_path / "hull.npz")]) == 0
+    assert main(args + ["-o", str(tmp_path / "carved.npz"), "--space-carving"]) == 0
+    for t in range(2):
+        hull = open_volumes(tmp_path / "hull.npz").frame(t)
+        carved = open_volumes(tmp_path / "carved.npz").frame(t)
+        assert not (carved & ~hull).any()
+        assert 0.5 * hull.sum() < carved.sum() < hull.sum()

@@ -633,6 +633,9 @@ def _add_carve_parser(sub, common) -> None:
                        help=f"voxels along the longest axis of a fitted grid (default {DEFAULT_RESOLUTION})")
     carve.add_argument("--voxel-size", type=_positive, metavar="S",
                        help="instead: the voxel edge of a fitted grid, in the cameras' world units")
+    carve.add_argument("--space-carving", action="store_true",
+                       help="carve each visual hull further by colour consistency across the views "
+                            "that see a voxel (removes phantom volume; a few seconds per frame)")
     carve.add_argument("--masks-out", metavar="DIR",
                        help="also write the silhouettes as DIR/<camera>/<frame>.png")
     carve.add_argument("--quiet", "-q", action="store_true", help="print nothing")
@@ -664,7 +667,8 @@ def cmd_carve(args: argparse.Namespace) -> int:
         grid = parse_grid(args.grid, studio.fps, studio.up)
     start = time.perf_counter()
     summary = write_carved(studio, out, CarveOptions(grid=grid, resolution=args.resolution,
-                                                        voxel_size=args.voxel_size),
+                                                        voxel_size=args.voxel_size,
+                                                        space_carving=args.space_carving),
                            masks_out=masks_out, show_progress=not args.quiet)
     seconds = time.perf_counter() - start
     if not args.quiet:

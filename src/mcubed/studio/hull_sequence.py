@@ -56,6 +56,10 @@ class CarveOptions:
     bounds_frames : int
         Frames sampled to fit the grid.
     silhouettes : SilhouetteOptions
+    space_carving : bool
+        Carve each visual hull further by colour consistency
+        (`mcubed.studio.space_carving`), which removes phantom volume the
+        silhouettes cannot, at a few seconds per frame.
     """
 
     grid: Grid | None = None
@@ -63,6 +67,7 @@ class CarveOptions:
     voxel_size: float | None = None
     bounds_frames: int = 10
     silhouettes: SilhouetteOptions = field(default_factory=SilhouetteOptions)
+    space_carving: bool = False
 
 
 def parse_grid(text: str, fps: float = DEFAULT_FPS, up: int = 2) -> Grid:
@@ -131,6 +136,7 @@ class StudioCarver:
     models: list[BackgroundModel] | None = None
     grid: Grid | None = None
     _hull: VisualHull | None = field(default=None, repr=False)
+    _noise: float | None = field(default=None, repr=False)
 
     def __post_init__(self):
         self.options.silhouettes.validate()
@@ -162,9 +168,44 @@ class StudioCarver:
         return [silhouette(st.image(i, t), m, self.options.silhouettes) for i, m in enumerate(self.models)]
 
     def carve(self, t: int, masks: list[np.ndarray] | None = None) -> np.ndarray:
-        """The visual hull of frame ``t`` on the grid."""
+        """The visual hull of frame ``t`` on the grid (space-carved if asked)."""
         assert self._hull is not None
-        return self._hull.carve(self.masks(t) if masks is None else masks)
+        masks = self.masks(t) if masks is None else masks
+        hull = self._hull.carve(masks)
+        if not self.options.space_carving or not hull.any():
+            return hull
+        from .space_carving import space_carve
+
+        st = self.studio
+        if st.images is None:
+            raise InputError(st.root, "space carving needs colour images, and the studio has only masks")
+        images = [st.image(i, t) for i in range(len(st.cameras))]
+        return space_carve(hull, self.grid, st.cameras, images, self._noise_std(), masks).occupancy
+
+    def _noise_std(self) -> float:
+        """The cameras' sensor noise (0..1 intensity units) for space carving:
+        from the background models' noise where subtraction gave the masks,
+        else measured against the empty-studio images."""
+        if self._noise is None:
+            if self.models is not None:
+                # σ of image minus background: two noise draws against an
+                # empty-studio image, about one against a learnt median.
+                self._noise = float(np.mean([np.mean(m.sigma) / (1.0 if m.learnt else np.sqrt(2.0))
+                                             for m in self.models])) / 255.0
+            else:
+                from .space_carving import estimate_noise
+
+                st = self.studio
+                frames = [int(t) for t in sample_indices(st.n_frames, STATS_FRAMES)]
+                cams = [i for i in range(len(st.cameras)) if st.backgrounds[i] is not None]
+                if not cams or st.images is None:
+                    raise InputError(st.root, "space carving with the studio's own masks needs "
+                                              "background/<camera>.png to measure the sensor noise")
+                self._noise = estimate_noise(
+                    [st.image(i, t) for t in frames for i in cams],
+                    [st.background(i) for _ in frames for i in cams],
+                    [st.mask(i, t) for t in frames for i in cams])
+        return self._noise
 
     def _fit_grid(self) -> Grid:
         st = self.studio
