@@ -27,6 +27,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from .bodies import BodyMotion, body_motion
 from .ellipsoid import EllipsoidSet
@@ -542,6 +543,15 @@ def run(
     """
     params = params or Parameters()
     params.validate()
+    # The per-frame stages are parallel already, and their matrices are small
+    # (3×3 to a few thousand rows): a BLAS thread pool on top only fights the
+    # workers for the cores (on this 2-core machine the matching stage took up
+    # to 3 times longer under load with it).
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _run(volumes, params, show_progress, engine)
+
+
+def _run(volumes: VolumeSequence, params: Parameters, show_progress: bool, engine: Engine | None) -> Result:
     timer = _Timer()
     engine = engine or Threads(params.workers)
     start = time.perf_counter()
