@@ -23,6 +23,7 @@ import argparse
 import time
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from mcubed import pipeline
 from mcubed.parallel import Processes, Threads
@@ -104,4 +105,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # As in `mcubed.pipeline.run`: one BLAS thread, the workers are the parallelism.
+    with threadpool_limits(limits=1, user_api="blas"):
+        raise SystemExit(main())
