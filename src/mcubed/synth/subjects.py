@@ -18,13 +18,14 @@ Axes of the rest pose:
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Callable
 
 import numpy as np
 
 from .model import ArticulatedModel, Primitive, SyntheticSequence, axis_rotation
 
-__all__ = ["MAX_SPEED", "SUBJECTS", "human", "quadruped", "robot_arm"]
+__all__ = ["MAX_SPEED", "SUBJECTS", "arm_rest_weight", "human", "quadruped", "robot_arm"]
 
 
 class _Builder:
@@ -170,7 +171,7 @@ def _human_model() -> ArticulatedModel:
     return b.build()
 
 
-def human(n_frames: int = 90, fps: float = 25.0, seed: int = 0) -> SyntheticSequence:
+def human(n_frames: int = 90, fps: float = 25.0, seed: int = 0, arm_rest: bool = False) -> SyntheticSequence:
     """A 1.75 m human doing a gymnastics mix.
 
     Twelve bodies: torso (root; pelvis to chest as one rigid body), head,
@@ -189,15 +190,46 @@ def human(n_frames: int = 90, fps: float = 25.0, seed: int = 0) -> SyntheticSequ
     fps : float
     seed : int
         Jitters the phases of the motion.
+    arm_rest : bool
+        The left arm hangs against the side of the torso, touching it, for the
+        middle third of the sequence (see `arm_rest_weight`): a limb whose voxels
+        merge with the torso's for a while. The rest of the motion is the same
+        as without, apart from a possibly slower tempo (`_paced`).
 
     Returns
     -------
     SyntheticSequence
     """
-    return _paced(_human_model(), _human_motion, n_frames, fps, seed)
+    motion = partial(_human_motion, arm_rest=True) if arm_rest else _human_motion
+    return _paced(_human_model(), motion, n_frames, fps, seed)
 
 
-def _human_motion(model: ArticulatedModel, w: _Waves) -> tuple[np.ndarray, np.ndarray]:
+#: Pose of the resting arm (degrees): no abduction, so the upper arm's capsule
+#: dips into the chest and the hand into the hip, with the elbow nearly straight.
+_ARM_REST = dict(abd=0.0, flex=4.0, tw=0.0, elbow=8.0)
+#: Motion time (s) over which the arm enters and leaves the resting pose.
+_ARM_REST_RAMP = 0.9
+
+
+def arm_rest_weight(w: "_Waves") -> np.ndarray:
+    """Blend [T] from the free arm motion (0) to the resting pose (1).
+
+    It is 1 over the middle third of the frames (``round(T/3) … round(2T/3) − 1``)
+    and eases in and out (smoothstep) over `_ARM_REST_RAMP` s of motion time
+    before and after, so a slower tempo (`_paced`) also slows the arm's way in
+    and out (in a short sequence the ramps may be cut short by its ends).
+    """
+    n = w.n
+    if n < 3:
+        return np.zeros(n)
+    scale = w.t[1] - w.t[0]  # motion time per frame
+    start, end = round(n / 3.0) * scale, (round(2.0 * n / 3.0) - 1) * scale  # first and last held frame
+    ramp = _ARM_REST_RAMP
+    u = np.clip(np.minimum(w.t - (start - ramp), (end + ramp) - w.t) / ramp, 0.0, 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
+def _human_motion(model: ArticulatedModel, w: _Waves, arm_rest: bool = False) -> tuple[np.ndarray, np.ndarray]:
     n = model.n_bodies
     rots = np.broadcast_to(np.eye(3), (w.n, n, 3, 3)).copy()
     idx = {name: i for i, name in enumerate(model.body_names)}
@@ -219,11 +251,16 @@ def _human_motion(model: ArticulatedModel, w: _Waves) -> tuple[np.ndarray, np.nd
         "r": dict(abd=(65.0, 50.0, 0.26, 1.9), flex=(20.0, 30.0, 0.41, 2.6), tw=(0.0, 25.0, 0.33, 1.1),
                   elbow=(55.0, 45.0, 0.33, -0.4)),
     }
+    rest = arm_rest_weight(w) if arm_rest else None
     for s, sx in (("l", 1.0), ("r", -1.0)):
         p = arm[s]
-        abd = np.maximum(w(*p["abd"]), 15.0)
-        rots[:, idx[f"upper_arm_{s}"]] = _r(1, sx * abd) @ _r(0, w(*p["flex"])) @ _r(2, w(*p["tw"]))
-        rots[:, idx[f"forearm_{s}"]] = _r(0, np.clip(w(*p["elbow"]), 0.0, 130.0))  # hinge
+        # Every wave is drawn, used or not, so the seed's phases stay the same.
+        angles = dict(abd=np.maximum(w(*p["abd"]), 15.0), flex=w(*p["flex"]), tw=w(*p["tw"]),
+                      elbow=np.clip(w(*p["elbow"]), 0.0, 130.0))
+        if rest is not None and s == "l":
+            angles = {k: (1.0 - rest) * v + rest * _ARM_REST[k] for k, v in angles.items()}
+        rots[:, idx[f"upper_arm_{s}"]] = _r(1, sx * angles["abd"]) @ _r(0, angles["flex"]) @ _r(2, angles["tw"])
+        rots[:, idx[f"forearm_{s}"]] = _r(0, angles["elbow"])  # hinge
 
     # Legs: hip ball joint (abduction never crosses the midline), knee hinge, ankle.
     leg = {
