@@ -71,10 +71,10 @@ def _bad_inputs(tmp: Path) -> dict[str, tuple[Path, str]]:
     save_volumes(p, np.zeros_like(occ), grid)
     cases["all_false"] = (p, "empty")
     empty_frame = occ.copy()
-    empty_frame[2] = False
-    p = tmp / "one_empty_frame.npz"
+    empty_frame[0] = False  # a later empty frame is bridged (tests/test_robustness.py)
+    p = tmp / "empty_first_frame.npz"
     save_volumes(p, empty_frame, grid)
-    cases["one_empty_frame"] = (p, "frame 2")
+    cases["empty_first_frame"] = (p, "frame 0")
     p = tmp / "single_frame.npz"
     save_volumes(p, occ[:1], grid)
     cases["single_frame"] = (p, "one frame")
@@ -139,7 +139,7 @@ def _bad_inputs(tmp: Path) -> dict[str, tuple[Path, str]]:
 
 
 BAD_CASES = [
-    "all_false", "one_empty_frame", "single_frame", "nan_origin", "inf_voxel_size",
+    "all_false", "empty_first_frame", "single_frame", "nan_origin", "inf_voxel_size",
     "negative_voxel_size", "bad_up", "missing_key", "missing_occupancy", "float_dtype",
     "complex_dtype", "three_d", "truncated_npz", "zero_byte_npz", "npy_named_npz", "nonexistent",
     "wrong_extension", "single_npy_file", "folder_different_shapes", "folder_truncated_npy",

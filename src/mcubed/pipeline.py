@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .bodies import BodyMotion, body_motion
+from .bridging import body_centers, bridge_motion, missing_frames
 from .ellipsoid import EllipsoidSet
 from .errors import InputError, ParameterError
 from .fitting import FitParameters, Thresholds, adjacency, merge_stage, split_stage
@@ -224,6 +225,10 @@ class Result:
     timings : dict of str to float
         Seconds per stage.
     parameters : Parameters
+    missing_frames : list of int
+        Frames without any occupied voxel: they have no voxel labels and their
+        poses and joints are bridged from the neighbouring frames
+        (`mcubed.bridging`).
     """
 
     grid: Grid
@@ -242,6 +247,7 @@ class Result:
     joint_names: list[str]
     timings: dict[str, float]
     parameters: Parameters
+    missing_frames: list[int] = field(default_factory=list)
 
     @property
     def n_bodies(self) -> int:
@@ -266,7 +272,7 @@ def _sample_frame(t: int, volumes):
     """Task of the surface stage: frame ``t``'s weighted sample (and, for the
     reference frame, its surface normals)."""
     fv = frame_voxels(volumes.frame(t))
-    if fv.n_occupied == 0:
+    if fv.n_occupied == 0 and t == 0:
         raise InputError(volumes.frame_source(t), f"frame {t} is empty (no occupied voxel)")
     return fv.sample(), fv.n_occupied, fv.surface_normals() if t == 0 else None
 
@@ -550,6 +556,9 @@ def run(
     timer.add("surface", start)
     samples, n_occupied, normals0 = sample_sequence(volumes, timer, show_progress, engine)
     t_count = samples.n_frames
+    # Empty frames (dropped by the capture) hold no evidence: the stages that fit
+    # poses to voxels skip them and their poses are bridged (`mcubed.bridging`).
+    missing = missing_frames(n_occupied)
 
     passes, found = discover_bodies(samples, params, timer, show_progress)
     start = time.perf_counter()
@@ -572,6 +581,7 @@ def run(
         labels0[b.mask0] = i
 
     motion = body_motion(paths, body_of_path, n_bodies)
+    motion = bridge_motion(motion, missing, body_centers(samples.points[0], labels0, n_bodies, samples.weights[0]))
     start = timer.add("skeleton", start)
 
     # Exact body motion: register each body's reference voxels to every frame,
@@ -586,14 +596,17 @@ def run(
     templates = Templates.from_labels(ref_surface, normals0, ref_labels[ref_voxels.surface],
                                       n_bodies, reg.max_template_points)
     motion, _ = register_sequence(templates, surfaces, motion, reg, engine=engine, show=show_progress)
+    motion = bridge_motion(motion, missing, body_centers(ref_occupied, ref_labels, n_bodies))
     probe = np.unique(np.linspace(0, t_count - 1, min(t_count, params.refine.probe_frames)).round().astype(int))
-    probe = [int(t) for t in probe if t != 0]
+    probe = [int(t) for t in probe if t != 0 and n_occupied[t] > 0]
     crops = {t: occupancy_crop(volumes.frame(t)) for t in probe}
     ref_labels, motion = refine_bodies(ref_occupied, ref_voxels.surface, normals0, ref_labels, motion,
                                        surfaces, crops, reg, params.refine)
     ref_labels, motion, mapping = merge_and_prune(ref_occupied, ref_voxels.surface, normals0, ref_labels,
                                                   motion, surfaces, probe, reg, params.refine)
     n_bodies = motion.rotations.shape[1]
+    centers = body_centers(ref_occupied, ref_labels, n_bodies)
+    motion = bridge_motion(motion, missing, centers)
     body_of_path = mapping[np.minimum(body_of_path, len(mapping) - 1)]
     reference = ReferenceLabels.from_points(ref_occupied, ref_labels, n_bodies)
     templates = Templates.from_labels(ref_surface, normals0, ref_labels[ref_voxels.surface], n_bodies,
@@ -601,6 +614,7 @@ def run(
     motion, residuals = register_sequence(templates, surfaces, motion, reg,
                                           iterations=reg.refine_iterations, engine=engine,
                                           show=show_progress)
+    motion = bridge_motion(motion, missing, centers)
     start = timer.add("registration", start)
 
     sizes = np.bincount(ref_labels, minlength=n_bodies)
@@ -623,7 +637,7 @@ def run(
     tracked = track_fast_bodies(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg,
                                 params.tracking)
     if tracked is not motion:
-        motion = tracked
+        motion = bridge_motion(tracked, missing, skeleton.joints)
         skeleton = skeleton_of(motion)
     # Renumber bodies in tree order: root first, parents before children.
     order = np.array(skeleton.order)
@@ -683,6 +697,7 @@ def run(
         joint_names=list(names),
         timings=timer.seconds,
         parameters=params,
+        missing_frames=[int(t) for t in missing],
     )
 
 

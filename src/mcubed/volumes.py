@@ -233,20 +233,13 @@ class VolumeSequence:
         return self._files[t] if self._files is not None else self.source
 
     def _check_not_all_empty(self) -> None:
-        if self._array is not None:
-            # In memory: check every frame at once and name the first empty one
-            # (the pipeline would stop there anyway, after reading the others).
-            occupied = self._array.any(axis=(1, 2, 3))
-            if not occupied.any():
-                raise InputError(self.source, "every frame is empty (no occupied voxel)")
-            if not occupied.all():
-                t = int(np.flatnonzero(~occupied)[0])
-                raise InputError(self.source, f"frame {t} is empty (no occupied voxel)")
-            return
-        for t in range(self.n_frames):
-            if self.frame(t).any():
-                return
-        raise InputError(self.source, "every frame is empty (no occupied voxel)")
+        # A later frame may be empty (a dropped frame: the pipeline bridges it),
+        # but the first frame is the reference every body is found in.
+        if self._array is not None and not self._array.any():
+            raise InputError(self.source, "every frame is empty (no occupied voxel)")
+        if not self.frame(0).any():
+            raise InputError(self.frame_source(0), "frame 0 is empty (no occupied voxel); the first "
+                                                   "frame is the reference and must hold the subject")
 
 
 def open_volumes(path: str | Path) -> VolumeSequence:

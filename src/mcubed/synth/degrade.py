@@ -13,9 +13,13 @@ Every function leaves its input untouched and returns a new array.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
-__all__ = ["empty_frames", "flip_frame", "flip_voxels", "noise_box", "pick_frames"]
+from ..groundtruth import GroundTruth
+
+__all__ = ["degraded_ground_truth", "empty_frames", "flip_frame", "flip_voxels", "noise_box", "pick_frames"]
 
 
 def noise_box(frame: np.ndarray, margin: float = 0.1) -> tuple[slice, slice, slice] | None:
@@ -113,3 +117,29 @@ def empty_frames(occupancy: np.ndarray, frames) -> np.ndarray:
     out = np.array(occupancy, dtype=bool, copy=True)
     out[np.asarray(frames, dtype=int)] = False
     return out
+
+
+def degraded_ground_truth(gt: GroundTruth, clean: np.ndarray, degraded: np.ndarray) -> GroundTruth:
+    """The ground truth of a degraded sequence, for `mcubed.evaluate.evaluate`.
+
+    Joints and body poses are the clean sequence's; the voxel labels are those
+    of the degraded sequence's occupied voxels (in its ``flatnonzero`` order):
+    a voxel of the subject keeps its body, a spurious voxel gets -1, which the
+    segmentation scores skip, and holes and emptied frames simply have no label.
+
+    Parameters
+    ----------
+    gt : GroundTruth
+        Of the clean sequence.
+    clean, degraded : ndarray [T, X, Y, Z] bool
+        The clean occupancy ``gt`` labels and its degraded version.
+    """
+    if clean.shape != degraded.shape or clean.shape[0] != gt.n_frames:
+        raise ValueError(f"shapes {clean.shape} and {degraded.shape} do not match {gt.n_frames} frames")
+    labels, offsets = [], np.zeros(gt.n_frames + 1, dtype=np.int64)
+    for t in range(gt.n_frames):
+        full = np.full(clean.shape[1:], -1, dtype=np.int32)
+        full[clean[t]] = gt.frame_labels(t)
+        labels.append(full[degraded[t]])
+        offsets[t + 1] = offsets[t] + labels[-1].size
+    return replace(gt, voxel_labels=np.concatenate(labels), voxel_label_offsets=offsets)
