@@ -30,6 +30,7 @@ import numpy as np
 
 from .bodies import BodyMotion, body_motion
 from .bridging import body_centers, bridge_motion, missing_frames
+from .denoise import CleanVolumes
 from .ellipsoid import EllipsoidSet
 from .errors import InputError, ParameterError
 from .fitting import FitParameters, Thresholds, adjacency, merge_stage, split_stage
@@ -115,6 +116,11 @@ class Parameters:
     min_part_voxels : float
         Remainders smaller than this fraction of the subject's voxels are kept as
         one body (too few voxels to split meaningfully).
+    speck_fraction : float
+        The analysis ignores groups of occupied voxels, and fills enclosed
+        cavities, smaller than this fraction of the frame's occupied voxels
+        (voxel noise, `mcubed.denoise`); 0 analyses the frames as they are.
+        Every input voxel is labelled either way.
     """
 
     fit: FitParameters = field(default_factory=FitParameters)
@@ -128,6 +134,7 @@ class Parameters:
     iterative: bool = True
     max_depth: int = 4
     min_part_voxels: float = 0.004
+    speck_fraction: float = 0.001
     revisit_largest: bool = False
     workers: int | None = None
     max_extent: int | None = 140
@@ -145,6 +152,8 @@ class Parameters:
             raise ParameterError("split fraction must be between 0 and 1")
         if self.fit.max_levels < 0 or self.max_depth < 0:
             raise ParameterError("levels and depth must be non-negative")
+        if not 0 <= self.speck_fraction < 1:
+            raise ParameterError("speck fraction must be at least 0 and below 1")
 
 
 @dataclass
@@ -553,6 +562,8 @@ def run(
     start = time.perf_counter()
     source = volumes
     volumes = working_volumes(source, params.max_extent)
+    if params.speck_fraction > 0:
+        volumes = CleanVolumes(volumes, params.speck_fraction)
     timer.add("surface", start)
     samples, n_occupied, normals0 = sample_sequence(volumes, timer, show_progress, engine)
     t_count = samples.n_frames
