@@ -117,10 +117,10 @@ class Parameters:
         Remainders smaller than this fraction of the subject's voxels are kept as
         one body (too few voxels to split meaningfully).
     speck_fraction : float
-        The analysis ignores groups of occupied voxels, and fills enclosed
-        cavities, smaller than this fraction of the frame's occupied voxels
-        (voxel noise, `mcubed.denoise`); 0 analyses the frames as they are.
-        Every input voxel is labelled either way.
+        The analysis ignores groups of occupied voxels smaller than this
+        fraction of the frame's occupied voxels (specks of noise,
+        `mcubed.denoise`); 0 analyses the frames as they are. Every input
+        voxel is labelled either way.
     """
 
     fit: FitParameters = field(default_factory=FitParameters)
