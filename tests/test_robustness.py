@@ -240,3 +240,20 @@ def test_human_with_two_percent_flipped_voxels_keeps_its_key_joints():
     assert ev.n_found >= 10, ev.missed
     assert ev.mean_error_voxels < 1.5
     assert ev.f_measure > 0.9
+
+
+def test_cli_runs_a_sequence_with_an_empty_frame(tmp_path, capsys):
+    from mcubed.cli import main
+    from mcubed.volumes import save_volumes
+
+    occ, grid, _ = render_sequence(robot_arm(n_frames=8), resolution=32)
+    path = tmp_path / "holed.npz"
+    save_volumes(path, empty_frames(occ, [4]), grid)
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--out", str(out), "--workers", "1", "--speck-fraction", "0.01"]) == 0
+    with np.load(out / "motion.npz") as m:
+        offsets = m["voxel_label_offsets"]
+        assert offsets.shape == (9,) and offsets[5] == offsets[4]
+        assert np.isfinite(m["joint_positions"]).all() and m["joint_positions"].shape[0] == 8
+    assert main(["run", str(path), "--out", str(tmp_path / "bad"), "--speck-fraction", "1"]) == 2
+    assert "speck fraction" in capsys.readouterr().err

@@ -250,6 +250,12 @@ def build_parser() -> argparse.ArgumentParser:
     skel.add_argument("--joints", choices=("motion", "paper"),
                       help="'motion' (default): joints fixed in both bodies, from their motion; "
                            "'paper': per-frame joints by axis growing")
+    # ---- noise (robustness branch): specks the analysis ignores
+    noise = run.add_argument_group("voxel noise")
+    noise.add_argument("--speck-fraction", type=_non_negative, metavar="F",
+                       help="ignore groups of occupied voxels smaller than this fraction of "
+                            f"the frame's occupied voxels (default {d.speck_fraction:g}; 0: "
+                            "analyse every voxel); every voxel is labelled either way")
     if hasattr(d, "workers"):
         perf = run.add_argument_group("performance")
         perf.add_argument("--workers", type=_int_at_least(1, 1024), metavar="N",
@@ -389,6 +395,9 @@ def parameters_from_args(args: argparse.Namespace):
         top["tracking"] = replace(p.tracking, enabled=False)
     if args.no_smoothing:
         top["smoothing"] = False
+    # noise (robustness branch)
+    if getattr(args, "speck_fraction", None) is not None:
+        top["speck_fraction"] = args.speck_fraction
     p = replace(p, fit=replace(p.fit, **fit), match=replace(p.match, **match),
                 identify=replace(p.identify, **ident), **top)
     p.validate()

@@ -142,6 +142,9 @@ def voxel_samples(volumes, labels: np.ndarray, offsets: np.ndarray, max_per_fram
         if len(lab) != len(idx):
             raise InputError(volumes.frame_source(t), f"frame {t} has {len(idx)} occupied voxels but the result "
                                                        f"labels {len(lab)}: not this result's input")
+        if len(idx) == 0:  # an empty frame (bridged by the pipeline): nothing to show
+            counts.append(0)
+            continue
         # Erode only the occupied box (padded by one empty voxel), not the grid.
         lo, hi = idx.min(axis=0), idx.max(axis=0) + 1
         crop = np.pad(occ[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]], 1)
