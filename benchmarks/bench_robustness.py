@@ -36,7 +36,12 @@ import numpy as np
 from mcubed.evaluate import evaluate, headline_figures
 from mcubed.export import motion_arrays
 from mcubed.pipeline import Parameters, run
-from mcubed.synth.degrade import degraded_ground_truth, empty_frames, flip_voxels, pick_frames
+from mcubed.synth.degrade import (
+    degraded_ground_truth,
+    empty_frames,
+    flip_voxels,
+    pick_frames,
+)
 from mcubed.synth.render import render_sequence
 from mcubed.synth.subjects import human
 from mcubed.volumes import VolumeSequence

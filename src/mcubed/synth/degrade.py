@@ -72,7 +72,7 @@ def flip_frame(frame: np.ndarray, fraction: float, rng: np.random.Generator,
     if box is None:
         return out
     view = out[box]  # a view: flipping it flips ``out``
-    n_flip = min(int(round(fraction * np.count_nonzero(out))), view.size)
+    n_flip = min(round(fraction * np.count_nonzero(out)), view.size)
     picked = rng.choice(view.size, size=n_flip, replace=False)
     flat = np.unravel_index(picked, view.shape)
     view[flat] = ~view[flat]

@@ -206,12 +206,12 @@ def human(n_frames: int = 90, fps: float = 25.0, seed: int = 0, arm_rest: bool =
 
 #: Pose of the resting arm (degrees): no abduction, so the upper arm's capsule
 #: dips into the chest and the hand into the hip, with the elbow nearly straight.
-_ARM_REST = dict(abd=0.0, flex=4.0, tw=0.0, elbow=8.0)
+_ARM_REST = {"abd": 0.0, "flex": 4.0, "tw": 0.0, "elbow": 8.0}
 #: Motion time (s) over which the arm enters and leaves the resting pose.
 _ARM_REST_RAMP = 0.9
 
 
-def arm_rest_weight(w: "_Waves") -> np.ndarray:
+def arm_rest_weight(w: _Waves) -> np.ndarray:
     """Blend [T] from the free arm motion (0) to the resting pose (1).
 
     It is 1 over the middle third of the frames (``round(T/3) … round(2T/3) − 1``)
@@ -255,8 +255,8 @@ def _human_motion(model: ArticulatedModel, w: _Waves, arm_rest: bool = False) ->
     for s, sx in (("l", 1.0), ("r", -1.0)):
         p = arm[s]
         # Every wave is drawn, used or not, so the seed's phases stay the same.
-        angles = dict(abd=np.maximum(w(*p["abd"]), 15.0), flex=w(*p["flex"]), tw=w(*p["tw"]),
-                      elbow=np.clip(w(*p["elbow"]), 0.0, 130.0))
+        angles = {"abd": np.maximum(w(*p["abd"]), 15.0), "flex": w(*p["flex"]), "tw": w(*p["tw"]),
+                  "elbow": np.clip(w(*p["elbow"]), 0.0, 130.0)}
         if rest is not None and s == "l":
             angles = {k: (1.0 - rest) * v + rest * _ARM_REST[k] for k, v in angles.items()}
         rots[:, idx[f"upper_arm_{s}"]] = _r(1, sx * angles["abd"]) @ _r(0, angles["flex"]) @ _r(2, angles["tw"])
