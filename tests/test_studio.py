@@ -547,7 +547,8 @@ def test_visual_hull_with_cameras_inside_the_grid():
 def test_cli_run_goes_from_images_to_bvh(studio_dir, tmp_path):
     out = tmp_path / "result"
     assert main(["run", str(studio_dir[0]), "--out", str(out), "--resolution", "40", "-q"]) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["ellipsoids.npz", "motion.npz", "skeleton.bvh"]
+    assert sorted(p.name for p in out.iterdir()) == ["ellipsoids.npz", "motion.npz", "report", "run.json",
+                                                     "skeleton.bvh", "subject.glb"]
     assert (out / "skeleton.bvh").read_text().startswith("HIERARCHY")
 
 
