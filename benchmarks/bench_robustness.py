@@ -11,7 +11,8 @@ the clean motion (spurious voxels are not scored in the segmentation, see
 * ``arm_rest``: ``human(arm_rest=True)``, the left arm held against the torso
   for the middle third of the sequence;
 * ``arm_rest+flip``: both;
-* ``empty``: two inner frames emptied (a dropped frame is bridged).
+* ``empty``: two inner frames emptied (a dropped frame is bridged);
+* ``drop``: the same two frames deleted from the sequence (the motion jumps).
 
 Usage::
 
@@ -38,6 +39,7 @@ from mcubed.export import motion_arrays
 from mcubed.pipeline import Parameters, run
 from mcubed.synth.degrade import (
     degraded_ground_truth,
+    drop_frames,
     empty_frames,
     flip_voxels,
     pick_frames,
@@ -46,7 +48,7 @@ from mcubed.synth.render import render_sequence
 from mcubed.synth.subjects import human
 from mcubed.volumes import VolumeSequence
 
-CASES = ("clean", "flip", "arm_rest", "arm_rest+flip", "empty")
+CASES = ("clean", "flip", "arm_rest", "arm_rest+flip", "empty", "drop")
 #: The joints the issue's bars name.
 KEY_JOINTS = ("shoulder_l", "shoulder_r", "elbow_l", "elbow_r", "hip_l", "hip_r", "knee_l", "knee_r")
 
@@ -60,6 +62,9 @@ def degrade(case: str, seed: int, resolution: int, frames: int, fraction: float,
         occ = flip_voxels(occ, fraction, seed=seed)
     if case == "empty":
         occ = empty_frames(occ, pick_frames(frames, n_empty, seed=seed))
+    if case == "drop":
+        occ, gt = drop_frames(clean, gt, pick_frames(frames, n_empty, seed=seed))
+        return occ, grid, gt
     if occ is not clean:
         gt = degraded_ground_truth(gt, clean, occ)
     return occ, grid, gt
@@ -78,14 +83,14 @@ def bench(case: str, seed: int, resolution: int, frames: int, fraction: float, n
         "case": case,
         "seed": seed,
         "resolution": resolution,
-        "frames": frames,
+        "frames": int(occ.shape[0]),
         **headline_figures(ev),
         "key_joints_error_voxels": key,
         "accel_ratio": ev.accel_ratio,
         "missing_frames": result.missing_frames,
         "bodies": result.n_bodies,
         "seconds": seconds,
-        "ms_per_frame": 1000.0 * seconds / frames,
+        "ms_per_frame": 1000.0 * seconds / occ.shape[0],
     }
 
 
@@ -116,7 +121,7 @@ def main(argv=None) -> int:
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--frames", type=int, default=90)
     ap.add_argument("--fraction", type=float, default=0.02, help="voxels flipped per occupied voxel")
-    ap.add_argument("--empty", type=int, default=2, help="frames emptied in the 'empty' case")
+    ap.add_argument("--empty", type=int, default=2, help="frames emptied (deleted) in the 'empty' ('drop') case")
     ap.add_argument("--json", help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
     cases = args.cases.split(",")

@@ -18,6 +18,7 @@ from mcubed.export import motion_arrays
 from mcubed.pipeline import Parameters, run
 from mcubed.synth.degrade import (
     degraded_ground_truth,
+    drop_frames,
     empty_frames,
     flip_frame,
     flip_voxels,
@@ -257,3 +258,13 @@ def test_cli_runs_a_sequence_with_an_empty_frame(tmp_path, capsys):
         assert np.isfinite(m["joint_positions"]).all() and m["joint_positions"].shape[0] == 8
     assert main(["run", str(path), "--out", str(tmp_path / "bad"), "--speck-fraction", "1"]) == 2
     assert "speck fraction" in capsys.readouterr().err
+
+
+def test_drop_frames_removes_them_from_volumes_and_ground_truth():
+    occ, _, gt = render_sequence(robot_arm(n_frames=6), resolution=24)
+    out, dgt = drop_frames(occ, gt, [2, 4])
+    keep = [0, 1, 3, 5]
+    assert np.array_equal(out, occ[keep]) and dgt.n_frames == 4
+    assert np.array_equal(dgt.joint_positions, gt.joint_positions[keep])
+    for i, t in enumerate(keep):
+        assert np.array_equal(dgt.frame_labels(i), gt.frame_labels(t))

@@ -19,7 +19,8 @@ import numpy as np
 
 from ..groundtruth import GroundTruth
 
-__all__ = ["degraded_ground_truth", "empty_frames", "flip_frame", "flip_voxels", "noise_box", "pick_frames"]
+__all__ = ["degraded_ground_truth", "drop_frames", "empty_frames", "flip_frame", "flip_voxels", "noise_box",
+           "pick_frames"]
 
 
 def noise_box(frame: np.ndarray, margin: float = 0.1) -> tuple[slice, slice, slice] | None:
@@ -143,3 +144,17 @@ def degraded_ground_truth(gt: GroundTruth, clean: np.ndarray, degraded: np.ndarr
         labels.append(full[degraded[t]])
         offsets[t + 1] = offsets[t] + labels[-1].size
     return replace(gt, voxel_labels=np.concatenate(labels), voxel_label_offsets=offsets)
+
+
+def drop_frames(occupancy: np.ndarray, gt: GroundTruth, frames) -> tuple[np.ndarray, GroundTruth]:
+    """The sequence and its ground truth without the given frames: frames lost
+    without a trace, so the motion jumps where they were (compare
+    `empty_frames`, where the frame is still there, empty)."""
+    frames = np.asarray(frames, dtype=int)
+    keep = np.setdiff1d(np.arange(gt.n_frames), frames)
+    labels = [gt.frame_labels(t) for t in keep]
+    offsets = np.concatenate([[0], np.cumsum([len(lab) for lab in labels])]).astype(np.int64)
+    out = replace(gt, joint_positions=gt.joint_positions[keep], body_transforms=gt.body_transforms[keep],
+                  voxel_labels=np.concatenate(labels) if labels else np.zeros(0, np.int32),
+                  voxel_label_offsets=offsets)
+    return np.asarray(occupancy)[keep], out
