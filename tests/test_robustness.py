@@ -10,7 +10,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from mcubed.bodies import BodyMotion
-from mcubed.bridging import body_centers, bridge_motion, missing_frames
+from mcubed.bridging import (
+    FrameSubset,
+    bridge_motion,
+    expand_motion,
+    expand_offsets,
+    expand_positions,
+    missing_frames,
+)
 from mcubed.denoise import remove_specks
 from mcubed.errors import InputError
 from mcubed.evaluate import evaluate
@@ -202,28 +209,55 @@ def test_bridge_motion_is_exact_for_a_uniform_motion_and_holds_the_tail():
     with pytest.raises(ValueError):
         bridge_motion(truth, [0])
     assert np.array_equal(missing_frames([5, 0, 3, 0]), [1, 3])
-    pts = np.array([[0.0, 0, 0], [2, 0, 0], [5, 5, 5]])
-    assert np.allclose(body_centers(pts, np.array([0, 0, -1]), 2), [[1, 0, 0], [7 / 3, 5 / 3, 5 / 3]])
+    present = np.array([0, 1, 2, 6, 7, 9, 10])
+    compact = BodyMotion(truth.rotations[present], truth.translations[present])
+    full = expand_motion(compact, present, 12, center[None])
+    assert np.allclose(full.rotations[:11], truth.rotations[:11], atol=1e-9)
+    assert np.allclose(full.translations[:11], truth.translations[:11], atol=1e-9)
+    pos = np.arange(7.0)[:, None] * [1.0, 2.0]
+    assert np.allclose(expand_positions(pos, present, 12)[[3, 4, 8, 11]], [[2.25, 4.5], [2.5, 5], [4.5, 9], [6, 12]])
+    assert np.array_equal(expand_offsets(np.array([0, 5, 9, 12]), np.array([0, 2, 3]), 5), [0, 5, 5, 9, 12, 12])
 
 
-def test_pipeline_bridges_an_empty_middle_frame():
+def test_pipeline_analyses_the_occupied_frames_and_bridges_the_empty_one():
     occ, grid, gt = render_sequence(robot_arm(n_frames=12), resolution=48)
     k = 6
     holed = empty_frames(occ, [k])
     result = run(VolumeSequence.from_array(holed, grid), Parameters(workers=1))
-    assert result.missing_frames == [k]
+    assert result.missing_frames == [k] and result.n_frames == 12
     assert result.voxel_label_offsets[k + 1] == result.voxel_label_offsets[k]  # nothing to label
-    joints = result.joint_positions
-    assert np.isfinite(joints).all()
-    # The bridged frame lies between its neighbours, about where the clean run puts it.
-    mid = 0.5 * (joints[k - 1] + joints[k + 1])
-    step = np.linalg.norm(joints[k + 1] - joints[k - 1], axis=-1)
-    assert np.all(np.linalg.norm(joints[k] - mid, axis=-1) <= 0.5 * step + 2 * grid.voxel_size)
+    assert result.paths.n_frames == 12 and not result.paths.counts[k].any()
+    assert all(len(pr.labels) == 12 and len(pr.labels[k]) == 0 for pr in result.passes)
+    # The analysis is the one of the sequence without that frame...
+    dropped, _ = drop_frames(occ, gt, [k])
+    alone = run(VolumeSequence.from_array(dropped, grid), Parameters(workers=1))
+    present = np.setdiff1d(np.arange(12), [k])
+    np.testing.assert_array_equal(result.skeleton.joints, alone.skeleton.joints)
+    np.testing.assert_allclose(result.body_transforms[present], alone.body_transforms)
+    np.testing.assert_array_equal(result.voxel_labels, alone.voxel_labels)
+    # ...with the frame bridged: poses halfway (in rotation angle) between its neighbours.
+    r = result.body_transforms[..., :3, :3]
+    for b in range(r.shape[1]):
+        before = Rotation.from_matrix(r[k - 1, b])
+        half = (before.inv() * Rotation.from_matrix(r[k, b])).magnitude()
+        whole = (before.inv() * Rotation.from_matrix(r[k + 1, b])).magnitude()
+        assert abs(half - 0.5 * whole) < 1e-6
+    assert np.isfinite(result.joint_positions).all()
     ev = evaluate(motion_arrays(result), degraded_ground_truth(gt, occ, holed))
     assert ev.n_voxels == int(holed.sum())  # every voxel labelled and scored
     # The reference frame must hold the subject.
     with pytest.raises(InputError, match="frame 0"):
         VolumeSequence.from_array(empty_frames(occ, [0]), grid)
+
+
+def test_frame_subset_reads_the_chosen_frames_at_both_resolutions():
+    from mcubed.resolution import working_volumes
+
+    occ, grid, _ = render_sequence(robot_arm(n_frames=5), resolution=24)
+    vols = VolumeSequence.from_array(occ, grid)
+    sub = FrameSubset(working_volumes(vols, None), np.array([0, 3, 4]))
+    assert sub.n_frames == 3 and sub.factor == 1 and sub.grid == vols.grid
+    assert np.array_equal(sub.frame(1), occ[3]) and np.array_equal(sub.source.frame(2), occ[4])
 
 
 # --------------------------------------------------------------------------- end to end

@@ -24,12 +24,19 @@ bounded by the samples, not the volumes.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from .bodies import BodyMotion, body_motion
-from .bridging import body_centers, bridge_motion, missing_frames
+from .bridging import (
+    FrameSubset,
+    expand_motion,
+    expand_offsets,
+    expand_positions,
+    held_frames,
+    missing_frames,
+)
 from .denoise import CleanVolumes
 from .ellipsoid import EllipsoidSet
 from .errors import InputError, ParameterError
@@ -566,10 +573,17 @@ def run(
         volumes = CleanVolumes(volumes, params.speck_fraction)
     timer.add("surface", start)
     samples, n_occupied, normals0 = sample_sequence(volumes, timer, show_progress, engine)
-    t_count = samples.n_frames
-    # Empty frames (dropped by the capture) hold no evidence: the stages that fit
-    # poses to voxels skip them and their poses are bridged (`mcubed.bridging`).
+    # Empty frames (dropped by the capture) hold no evidence: the analysis runs
+    # on the other frames, as if the empty ones had never been recorded, and its
+    # results are bridged over them at the end (`mcubed.bridging`).
+    n_full = samples.n_frames
     missing = missing_frames(n_occupied)
+    present = np.setdiff1d(np.arange(n_full), missing)
+    if missing.size:
+        samples = Samples([samples.points[t] for t in present], [samples.surface[t] for t in present],
+                          [samples.weights[t] for t in present])
+        volumes = FrameSubset(volumes, present)
+    t_count = samples.n_frames
 
     passes, found = discover_bodies(samples, params, timer, show_progress)
     start = time.perf_counter()
@@ -592,7 +606,6 @@ def run(
         labels0[b.mask0] = i
 
     motion = body_motion(paths, body_of_path, n_bodies)
-    motion = bridge_motion(motion, missing, body_centers(samples.points[0], labels0, n_bodies, samples.weights[0]))
     start = timer.add("skeleton", start)
 
     # Exact body motion: register each body's reference voxels to every frame,
@@ -607,17 +620,14 @@ def run(
     templates = Templates.from_labels(ref_surface, normals0, ref_labels[ref_voxels.surface],
                                       n_bodies, reg.max_template_points)
     motion, _ = register_sequence(templates, surfaces, motion, reg, engine=engine, show=show_progress)
-    motion = bridge_motion(motion, missing, body_centers(ref_occupied, ref_labels, n_bodies))
     probe = np.unique(np.linspace(0, t_count - 1, min(t_count, params.refine.probe_frames)).round().astype(int))
-    probe = [int(t) for t in probe if t != 0 and n_occupied[t] > 0]
+    probe = [int(t) for t in probe if t != 0]
     crops = {t: occupancy_crop(volumes.frame(t)) for t in probe}
     ref_labels, motion = refine_bodies(ref_occupied, ref_voxels.surface, normals0, ref_labels, motion,
                                        surfaces, crops, reg, params.refine)
     ref_labels, motion, mapping = merge_and_prune(ref_occupied, ref_voxels.surface, normals0, ref_labels,
                                                   motion, surfaces, probe, reg, params.refine)
     n_bodies = motion.rotations.shape[1]
-    centers = body_centers(ref_occupied, ref_labels, n_bodies)
-    motion = bridge_motion(motion, missing, centers)
     body_of_path = mapping[np.minimum(body_of_path, len(mapping) - 1)]
     reference = ReferenceLabels.from_points(ref_occupied, ref_labels, n_bodies)
     templates = Templates.from_labels(ref_surface, normals0, ref_labels[ref_voxels.surface], n_bodies,
@@ -625,7 +635,6 @@ def run(
     motion, residuals = register_sequence(templates, surfaces, motion, reg,
                                           iterations=reg.refine_iterations, engine=engine,
                                           show=show_progress)
-    motion = bridge_motion(motion, missing, centers)
     start = timer.add("registration", start)
 
     sizes = np.bincount(ref_labels, minlength=n_bodies)
@@ -648,7 +657,7 @@ def run(
     tracked = track_fast_bodies(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg,
                                 params.tracking)
     if tracked is not motion:
-        motion = bridge_motion(tracked, missing, skeleton.joints)
+        motion = tracked
         skeleton = skeleton_of(motion)
     # Renumber bodies in tree order: root first, parents before children.
     order = np.array(skeleton.order)
@@ -674,26 +683,35 @@ def run(
     # what makes joints jitter from frame to frame. The bodies keep the poses
     # their voxels gave, which are what carries each voxel (labels, transforms).
     # The paper's per-frame joints are kept as the paper has them.
+    # Poses over the empty frames are bridged from their neighbours, before
+    # smoothing, which needs the frames evenly spaced in time.
+    full_motion = expand_motion(motion, present, n_full, skeleton.joints)
     smooth = params.smoothing and params.joints != "paper"
-    articulated = smooth_motion(motion, skeleton.joints) if smooth else motion
+    articulated = smooth_motion(full_motion, skeleton.joints) if smooth else full_motion
     if params.joints == "paper":
-        joints_vox = paper_joints(paths, body_of_path, skeleton)
+        joints_vox = expand_positions(paper_joints(paths, body_of_path, skeleton), present, n_full)
     else:
         joints_vox = forward_joint_positions(skeleton, articulated)
     grid = volumes.grid
     joint_positions = grid.to_world(joints_vox)
-    body_transforms = _world_transforms(motion, grid)
+    body_transforms = _world_transforms(full_motion, grid)
     start = timer.add("skeleton", start)
 
     labels, offsets = label_voxels(volumes, reference, motion, show_progress, engine)
+    offsets = expand_offsets(offsets, present, n_full)
     timer.add("labelling", start)
+    if missing.size:
+        # Per-frame records of the tracked ellipsoids: held over the empty frames.
+        paths = _held_paths(paths, present, n_full)
+        passes = [replace(pr, paths=_held_paths(pr.paths, present, n_full),
+                          labels=_expand_labels(pr.labels, present, n_full)) for pr in passes]
 
     names = body_names(skeleton.parents, joints_vox[0], ref_occupied, ref_labels, grid.up,
                        travel=joints_vox[-1, 0] - joints_vox[0, 0])
     return Result(
         grid=source.grid,
         working_grid=volumes.grid,
-        n_frames=t_count,
+        n_frames=n_full,
         passes=passes,
         paths=paths,
         body_of_path=body_of_path,
@@ -710,6 +728,28 @@ def run(
         parameters=params,
         missing_frames=[int(t) for t in missing],
     )
+
+
+def _held_paths(paths: Paths, present: np.ndarray, n_frames: int) -> Paths:
+    """Paths of the present frames put back among ``n_frames`` frames: the
+    ellipsoids hold still over an empty frame, with no voxels."""
+    idx = held_frames(present, n_frames)
+    counts = paths.counts[idx].copy()
+    counts[np.setdiff1d(np.arange(n_frames), present)] = 0
+
+    def per_frame(a: np.ndarray) -> np.ndarray:
+        return a[idx] if len(a) == len(present) else a
+
+    return Paths(paths.centers[idx], paths.axes[idx], paths.radii[idx], counts, paths.errors[idx],
+                 per_frame(paths.splits), per_frame(paths.merges), per_frame(paths.raw_counts))
+
+
+def _expand_labels(labels: list[np.ndarray], present: np.ndarray, n_frames: int) -> list[np.ndarray]:
+    """Per-frame sample labels with the empty frames put back (no samples)."""
+    out = [np.zeros(0, np.int16)] * n_frames
+    for k, t in enumerate(present):
+        out[int(t)] = labels[k]
+    return out
 
 
 def _joint_planes(skeleton: Skeleton, occupied: np.ndarray, labels: np.ndarray):
