@@ -109,7 +109,7 @@ class FrameSubset:
         return self.volumes.grid
 
     @property
-    def source(self) -> "FrameSubset":
+    def source(self) -> FrameSubset:
         return FrameSubset(self.volumes.source, self.frames)
 
     @property
