@@ -2,7 +2,8 @@
 
 Data flow::
 
-    VolumeSequence ──surface──▶ per-frame voxel samples (kept for the whole run)
+    VolumeSequence ──denoise (specks)──surface──▶ per-frame voxel samples (kept
+        for the whole run; empty frames are set aside and bridged at the end)
         ──fitting (frame 1)──▶ ellipsoids ──matching (frames 2…T)──▶ Paths
         ──identification──▶ bodies        (iterated on each remainder, see below)
         ──bodies──▶ BodyMotion ──skeleton──▶ Skeleton, joint positions
@@ -242,9 +243,10 @@ class Result:
         Seconds per stage.
     parameters : Parameters
     missing_frames : list of int
-        Frames without any occupied voxel: they have no voxel labels and their
-        poses and joints are bridged from the neighbouring frames
-        (`mcubed.bridging`).
+        Frames without any occupied voxel: the analysis ran without them; they
+        have no voxel labels, their poses and joints are bridged from the
+        neighbouring frames and the ellipsoids hold still over them, with no
+        voxels (`mcubed.bridging`).
     """
 
     grid: Grid
