@@ -245,9 +245,11 @@ def test_pipeline_analyses_the_occupied_frames_and_bridges_the_empty_one():
     assert np.isfinite(result.joint_positions).all()
     ev = evaluate(motion_arrays(result), degraded_ground_truth(gt, occ, holed))
     assert ev.n_voxels == int(holed.sum())  # every voxel labelled and scored
-    # The reference frame must hold the subject.
+    # The reference frame must hold the subject, and some other frame too.
     with pytest.raises(InputError, match="frame 0"):
         VolumeSequence.from_array(empty_frames(occ, [0]), grid)
+    with pytest.raises(InputError, match="two frames"):
+        run(VolumeSequence.from_array(empty_frames(occ, np.arange(1, 12)), grid), Parameters(workers=1))
 
 
 def test_frame_subset_reads_the_chosen_frames_at_both_resolutions():

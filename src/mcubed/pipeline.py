@@ -581,6 +581,8 @@ def run(
     n_full = samples.n_frames
     missing = missing_frames(n_occupied)
     present = np.setdiff1d(np.arange(n_full), missing)
+    if len(present) < 2:
+        raise InputError(source.source, "only frame 0 holds voxels; at least two frames must")
     if missing.size:
         samples = Samples([samples.points[t] for t in present], [samples.surface[t] for t in present],
                           [samples.weights[t] for t in present])
