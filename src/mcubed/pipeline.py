@@ -2,7 +2,8 @@
 
 Data flow::
 
-    VolumeSequence ──surface──▶ per-frame voxel samples (kept for the whole run)
+    VolumeSequence ──denoise (specks)──surface──▶ per-frame voxel samples (kept
+        for the whole run; empty frames are set aside and bridged at the end)
         ──fitting (frame 1)──▶ ellipsoids ──matching (frames 2…T)──▶ Paths
         ──identification──▶ bodies        (iterated on each remainder, see below)
         ──bodies──▶ BodyMotion ──skeleton──▶ Skeleton, joint positions
@@ -24,12 +25,21 @@ bounded by the samples, not the volumes.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
 from .bodies import BodyMotion, body_motion
+from .bridging import (
+    FrameSubset,
+    expand_motion,
+    expand_offsets,
+    expand_positions,
+    held_frames,
+    missing_frames,
+)
+from .denoise import CleanVolumes
 from .ellipsoid import EllipsoidSet
 from .errors import InputError, ParameterError
 from .fitting import FitParameters, Thresholds, adjacency, merge_stage, split_stage
@@ -115,6 +125,11 @@ class Parameters:
     min_part_voxels : float
         Remainders smaller than this fraction of the subject's voxels are kept as
         one body (too few voxels to split meaningfully).
+    speck_fraction : float
+        The analysis ignores groups of occupied voxels smaller than this
+        fraction of the frame's occupied voxels (specks of noise,
+        `mcubed.denoise`); 0 analyses the frames as they are. Every input
+        voxel is labelled either way.
     """
 
     fit: FitParameters = field(default_factory=FitParameters)
@@ -128,6 +143,7 @@ class Parameters:
     iterative: bool = True
     max_depth: int = 4
     min_part_voxels: float = 0.004
+    speck_fraction: float = 0.001
     revisit_largest: bool = False
     workers: int | None = None
     max_extent: int | None = 140
@@ -145,6 +161,8 @@ class Parameters:
             raise ParameterError("split fraction must be between 0 and 1")
         if self.fit.max_levels < 0 or self.max_depth < 0:
             raise ParameterError("levels and depth must be non-negative")
+        if not 0 <= self.speck_fraction < 1:
+            raise ParameterError("speck fraction must be at least 0 and below 1")
 
 
 @dataclass
@@ -225,6 +243,11 @@ class Result:
     timings : dict of str to float
         Seconds per stage.
     parameters : Parameters
+    missing_frames : list of int
+        Frames without any occupied voxel: the analysis ran without them; they
+        have no voxel labels, their poses and joints are bridged from the
+        neighbouring frames and the ellipsoids hold still over them, with no
+        voxels (`mcubed.bridging`).
     """
 
     grid: Grid
@@ -243,6 +266,7 @@ class Result:
     joint_names: list[str]
     timings: dict[str, float]
     parameters: Parameters
+    missing_frames: list[int] = field(default_factory=list)
 
     @property
     def n_bodies(self) -> int:
@@ -267,7 +291,7 @@ def _sample_frame(t: int, volumes):
     """Task of the surface stage: frame ``t``'s weighted sample (and, for the
     reference frame, its surface normals)."""
     fv = frame_voxels(volumes.frame(t))
-    if fv.n_occupied == 0:
+    if fv.n_occupied == 0 and t == 0:
         raise InputError(volumes.frame_source(t), f"frame {t} is empty (no occupied voxel)")
     return fv.sample(), fv.n_occupied, fv.surface_normals() if t == 0 else None
 
@@ -557,8 +581,22 @@ def _run(volumes: VolumeSequence, params: Parameters, show_progress: bool, engin
     start = time.perf_counter()
     source = volumes
     volumes = working_volumes(source, params.max_extent)
+    if params.speck_fraction > 0:
+        volumes = CleanVolumes(volumes, params.speck_fraction)
     timer.add("surface", start)
     samples, n_occupied, normals0 = sample_sequence(volumes, timer, show_progress, engine)
+    # Empty frames (dropped by the capture) hold no evidence: the analysis runs
+    # on the other frames, as if the empty ones had never been recorded, and its
+    # results are bridged over them at the end (`mcubed.bridging`).
+    n_full = samples.n_frames
+    missing = missing_frames(n_occupied)
+    present = np.setdiff1d(np.arange(n_full), missing)
+    if len(present) < 2:
+        raise InputError(source.source, "only frame 0 holds voxels; at least two frames must")
+    if missing.size:
+        samples = Samples([samples.points[t] for t in present], [samples.surface[t] for t in present],
+                          [samples.weights[t] for t in present])
+        volumes = FrameSubset(volumes, present)
     t_count = samples.n_frames
 
     passes, found = discover_bodies(samples, params, timer, show_progress)
@@ -659,29 +697,39 @@ def _run(volumes: VolumeSequence, params: Parameters, show_progress: bool, engin
     # what makes joints jitter from frame to frame. The bodies keep the poses
     # their voxels gave, which are what carries each voxel (labels, transforms).
     # The paper's per-frame joints are kept as the paper has them.
+    # Poses over the empty frames are bridged from their neighbours, before
+    # smoothing, which needs the frames evenly spaced in time.
+    full_motion = expand_motion(motion, present, n_full, skeleton.joints)
     smooth = params.smoothing and params.joints != "paper"
-    articulated = smooth_motion(motion, skeleton.joints) if smooth else motion
+    articulated = smooth_motion(full_motion, skeleton.joints) if smooth else full_motion
     if params.joints == "paper":
         # Bodies that the refinement found in the voxels have no ellipsoids;
         # their joints are the motion's.
-        joints_vox = paper_joints(paths, body_of_path, skeleton,
-                                  fallback=forward_joint_positions(skeleton, articulated))
+        joints_vox = expand_positions(
+            paper_joints(paths, body_of_path, skeleton, fallback=forward_joint_positions(skeleton, motion)),
+            present, n_full)
     else:
         joints_vox = forward_joint_positions(skeleton, articulated)
     grid = volumes.grid
     joint_positions = grid.to_world(joints_vox)
-    body_transforms = _world_transforms(motion, grid)
+    body_transforms = _world_transforms(full_motion, grid)
     start = timer.add("skeleton", start)
 
     labels, offsets = label_voxels(volumes, reference, motion, show_progress, engine)
+    offsets = expand_offsets(offsets, present, n_full)
     timer.add("labelling", start)
+    if missing.size:
+        # Per-frame records of the tracked ellipsoids: held over the empty frames.
+        paths = _held_paths(paths, present, n_full)
+        passes = [replace(pr, paths=_held_paths(pr.paths, present, n_full),
+                          labels=_expand_labels(pr.labels, present, n_full)) for pr in passes]
 
     names = body_names(skeleton.parents, joints_vox[0], ref_occupied, ref_labels, grid.up,
                        travel=joints_vox[-1, 0] - joints_vox[0, 0])
     return Result(
         grid=source.grid,
         working_grid=volumes.grid,
-        n_frames=t_count,
+        n_frames=n_full,
         passes=passes,
         paths=paths,
         body_of_path=body_of_path,
@@ -696,7 +744,30 @@ def _run(volumes: VolumeSequence, params: Parameters, show_progress: bool, engin
         joint_names=list(names),
         timings=timer.seconds,
         parameters=params,
+        missing_frames=[int(t) for t in missing],
     )
+
+
+def _held_paths(paths: Paths, present: np.ndarray, n_frames: int) -> Paths:
+    """Paths of the present frames put back among ``n_frames`` frames: the
+    ellipsoids hold still over an empty frame, with no voxels."""
+    idx = held_frames(present, n_frames)
+    counts = paths.counts[idx].copy()
+    counts[np.setdiff1d(np.arange(n_frames), present)] = 0
+
+    def per_frame(a: np.ndarray) -> np.ndarray:
+        return a[idx] if len(a) == len(present) else a
+
+    return Paths(paths.centers[idx], paths.axes[idx], paths.radii[idx], counts, paths.errors[idx],
+                 per_frame(paths.splits), per_frame(paths.merges), per_frame(paths.raw_counts))
+
+
+def _expand_labels(labels: list[np.ndarray], present: np.ndarray, n_frames: int) -> list[np.ndarray]:
+    """Per-frame sample labels with the empty frames put back (no samples)."""
+    out = [np.zeros(0, np.int16)] * n_frames
+    for k, t in enumerate(present):
+        out[int(t)] = labels[k]
+    return out
 
 
 def _joint_planes(skeleton: Skeleton, occupied: np.ndarray, labels: np.ndarray):
