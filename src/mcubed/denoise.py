@@ -10,7 +10,9 @@ joints were lost.
 
 A subject is a few large connected pieces (usually one), so before the
 analysis each frame is cleaned of the connected groups of occupied voxels
-(26-connected) smaller than a fraction of the frame's occupied voxels. The
+(26-connected) smaller than a fraction of the frame's occupied voxels. A
+first look at the frame's 2×2×2 blocks, eight times cheaper to label, passes
+the frames that are in one piece. The
 threshold scales with the subject, so the grid's resolution and the subject's
 size do not matter, and a subject in one piece is left exactly as it is.
 
@@ -60,6 +62,8 @@ def remove_specks(volume: np.ndarray, fraction: float = 0.001) -> np.ndarray:
         return volume
     box = tuple(slice(int(a), int(c)) for a, c in zip(*b))
     crop = volume[box]
+    if _one_piece(crop):
+        return volume
     labels, n = ndimage.label(crop, structure=_FULL)
     if n <= 1:
         return volume
@@ -72,6 +76,23 @@ def remove_specks(volume: np.ndarray, fraction: float = 0.001) -> np.ndarray:
     out = np.zeros_like(volume)
     out[box] = keep[labels]
     return out
+
+
+def _one_piece(crop: np.ndarray) -> bool:
+    """Whether the occupied 2×2×2 blocks of ``crop`` form one 26-connected
+    group: a cheap first look (eight times fewer cells to label, most frames
+    are one piece). A speck nearly touching the subject can hide in its block
+    group; it is then a bump on the surface rather than a surface of its own."""
+    pad = [(0, int(n % 2)) for n in crop.shape]
+    fine = np.pad(crop, pad) if any(p[1] for p in pad) else np.ascontiguousarray(crop)
+    f8 = fine.view(np.uint8)
+    # Eight strided views ORed: far cheaper than a reduction over a reshape.
+    blocks = np.zeros(tuple(n // 2 for n in fine.shape), dtype=np.uint8)
+    for i in (0, 1):
+        for j in (0, 1):
+            for k in (0, 1):
+                blocks |= f8[i::2, j::2, k::2]
+    return ndimage.label(blocks, structure=_FULL)[1] <= 1
 
 
 @dataclass
