@@ -8,7 +8,7 @@ import pytest
 from analytic import axis_angle, random_rotation, voxel_points, voxelize_ellipsoids
 from mcubed.ellipsoid import EllipsoidSet
 from mcubed.fitting import FitParameters, fit_pieces, split_stage
-from mcubed.matching import (MatchParameters, Paths, align_axes, assign, match_frame_paper, predict,
+from mcubed.matching import (MatchParameters, Paths, align_axes, assign, match_cost, match_frame_paper, predict,
                              track_frame)
 
 SHAPE = (64, 64, 64)
@@ -184,3 +184,32 @@ def test_predict_moves_on_by_the_damped_velocity():
     b.centers = np.array([[1.0, 0, 0], [0, 2.0, 0]])
     assert predict(b, None, 0.7).centers == pytest.approx(b.centers)
     assert predict(b, a, 0.5).centers == pytest.approx(np.array([[1.5, 0, 0], [0, 3.0, 0]]))
+
+
+def test_mahalanobis_cost_measures_in_the_previous_shells_shape():
+    """A long shell along x: a centre 6 voxels along its length is nearer, in its
+    shape, than one 3 voxels across it (the Euclidean cost says the opposite)."""
+    prev = EllipsoidSet(np.zeros((1, 3)), np.eye(3)[None], np.array([[10.0, 2.0, 2.0]]),
+                        np.array([100]), np.zeros(1))
+    cur = EllipsoidSet(np.array([[6.0, 0, 0], [0, 3.0, 0]]), np.tile(np.eye(3), (2, 1, 1)),
+                       np.array([[10.0, 2, 2], [10.0, 2, 2]]), np.array([100, 100]), np.zeros(2))
+    euclid = match_cost(prev, cur, 1.0, 0.0)
+    maha = match_cost(prev, cur, 1.0, 0.0, "mahalanobis")
+    assert np.argmin(euclid[0]) == 1 and np.argmin(maha[0]) == 0
+    np.testing.assert_allclose(maha[0], [0.6, 1.5])
+
+
+def test_paper_matching_with_shape_distance_and_prediction_follows_the_sets(scenes):
+    fit = FitParameters()
+    match = MatchParameters(method="paper", distance="mahalanobis", predict=True)
+    pts, surf, _, _ = scenes[0]
+    _, prev = split_stage(pts, surf, 1.0, fit)
+    before = None
+    for t in range(1, len(scenes)):
+        pts, surf, truth, _ = scenes[t]
+        labels, ell, *_ = match_frame_paper(pts, surf, prev, 1.0, fit, match, before=before)
+        assert len(ell) == len(prev)
+        for k in range(len(ell)):
+            if np.any(labels == k):
+                assert np.bincount(truth[labels == k]).max() / np.count_nonzero(labels == k) > 0.9
+        before, prev = prev, ell

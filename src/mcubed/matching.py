@@ -32,6 +32,7 @@ from scipy.optimize import linear_sum_assignment
 from .ellipsoid import EllipsoidSet
 from .fitting import FitParameters, fit_pieces, split_stage
 
+MATCH_DISTANCES = ("euclidean", "mahalanobis")
 MATCHING_METHODS = ("track", "paper")
 
 
@@ -50,12 +51,24 @@ class MatchParameters:
         (in units of the mean shell radius) in the ``"paper"`` matching cost.
     velocity_damping : float
         Fraction of the last frame's velocity used to predict the next position.
+    distance : str
+        Centre distance of the ``"paper"`` matching: ``"euclidean"`` as in the
+        paper (over the mean shell radius), or ``"mahalanobis"``, the paper's
+        future work: each new centre measured in the shape of the previous
+        ellipsoid (its radii along its axes), so a long limb's shell is matched
+        along its length more readily than across it.
+    predict : bool
+        In the ``"paper"`` matching, compare the new ellipsoids with the
+        previous ones moved on by their damped velocity, so that fast limbs do
+        not swap (the paper compares with the previous positions).
     """
 
     method: str = "track"
     iterations: int = 3
     size_weight: float = 1.0
     velocity_damping: float = 0.7
+    distance: str = "euclidean"
+    predict: bool = False
 
 
 @dataclass
@@ -277,8 +290,12 @@ def match_frame_paper(
     fit: FitParameters,
     params: MatchParameters,
     weights: np.ndarray | None = None,
+    before: EllipsoidSet | None = None,
 ) -> tuple[np.ndarray, EllipsoidSet, int, int, int]:
     """The paper's matching of a freshly split frame to the previous frame.
+
+    ``before`` (the ellipsoids of the frame before ``prev``) gives the velocity
+    for ``params.predict``.
 
     Returns
     -------
@@ -294,8 +311,11 @@ def match_frame_paper(
     n_prev = len(prev)
     scale = float(np.mean(prev.radii)) or 1.0
     n_splits = n_merges = 0
+    if params.predict and before is not None:
+        prev = predict(prev, before, params.velocity_damping)
+
     for _ in range(4 * n_prev):
-        cost = _match_cost(prev, ell, scale, params.size_weight)
+        cost = match_cost(prev, ell, scale, params.size_weight, params.distance)
         target = np.argmin(cost, axis=1)
         hits = np.bincount(target, minlength=len(ell))
         dup = np.flatnonzero(hits > 1)
@@ -306,7 +326,7 @@ def match_frame_paper(
         j = int(splittable[np.argmax(hits[splittable])])
         labels, ell = _split_one(points, surface, labels, ell, j, fit, weights)
         n_splits += 1
-    cost = _match_cost(prev, ell, scale, params.size_weight)
+    cost = match_cost(prev, ell, scale, params.size_weight, params.distance)
     # One-to-one assignment; any previous ellipsoid still left over (duplicates
     # that could not be split) keeps its last shape.
     rows, cols = linear_sum_assignment(cost)
@@ -330,8 +350,18 @@ def match_frame_paper(
     return new_labels, out, raw, n_splits, n_merges
 
 
-def _match_cost(prev: EllipsoidSet, cur: EllipsoidSet, scale: float, size_weight: float) -> np.ndarray:
-    dist = np.linalg.norm(prev.centers[:, None] - cur.centers[None], axis=2) / scale
+def match_cost(prev: EllipsoidSet, cur: EllipsoidSet, scale: float, size_weight: float,
+               distance: str = "euclidean") -> np.ndarray:
+    """Cost [P, C] of matching previous ellipsoid p with current c: the centre
+    distance (over ``scale``, or in the shape of p for ``"mahalanobis"``) plus
+    ``size_weight`` times the relative difference of their voxel counts."""
+    offset = cur.centers[None] - prev.centers[:, None]  # [P, C, 3]
+    if distance == "mahalanobis":
+        # In p's frame, axis by axis over its radii: 1 on its shell.
+        local = np.einsum("pci,pij->pcj", offset, prev.axes) / np.maximum(prev.radii, 1e-6)[:, None, :]
+        dist = np.linalg.norm(local, axis=2)
+    else:
+        dist = np.linalg.norm(offset, axis=2) / scale
     a = prev.counts[:, None].astype(float)
     b = cur.counts[None, :].astype(float)
     size = np.abs(a - b) / np.maximum(np.maximum(a, b), 1.0)

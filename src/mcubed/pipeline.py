@@ -56,6 +56,7 @@ from .labelling import (
     refine_reference_labels,
 )
 from .matching import (
+    MATCH_DISTANCES,
     MATCHING_METHODS,
     MatchParameters,
     Paths,
@@ -151,6 +152,8 @@ class Parameters:
     def validate(self) -> None:
         if self.match.method not in MATCHING_METHODS:
             raise ParameterError(f"matching must be one of {', '.join(MATCHING_METHODS)}")
+        if self.match.distance not in MATCH_DISTANCES:
+            raise ParameterError(f"match distance must be one of {', '.join(MATCH_DISTANCES)}")
         if self.identify.grouping not in GROUPINGS:
             raise ParameterError(f"identification grouping must be one of {', '.join(GROUPINGS)}")
         if self.identify.curve not in IDENTIFICATION_CURVES:
@@ -373,7 +376,8 @@ def _match_paper(g: Samples, th: Thresholds, lab0, ell0, params: Parameters, lab
             labels.append(np.zeros(0, np.int16))
             continue
         lab, ell, raw[t], splits[t], merges[t] = match_frame_paper(
-            g.points[t], g.surface[t], frames[-1], th.t_split, params.fit, params.match, weights=g.weights[t])
+            g.points[t], g.surface[t], frames[-1], th.t_split, params.fit, params.match, weights=g.weights[t],
+            before=frames[-2] if len(frames) > 1 else None)
         frames.append(ell)
         labels.append(lab.astype(np.int16))
     return Paths.stack(frames, splits, merges, raw), labels

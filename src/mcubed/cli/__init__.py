@@ -110,6 +110,13 @@ def build_parser() -> argparse.ArgumentParser:
                        help="'track' (default): partition each frame with the previous "
                             "ellipsoids; 'paper': split every frame and match, with the "
                             "duplicate-split and missing-merge repairs")
+    match.add_argument("--match-distance", choices=("euclidean", "mahalanobis"),
+                       help="centre distance of the 'paper' matching: 'euclidean' (default, the "
+                            "paper's) or 'mahalanobis' (in the previous ellipsoid's shape, the "
+                            "paper's future work)")
+    match.add_argument("--match-predict", action="store_true",
+                       help="'paper' matching against the previous ellipsoids moved on by their "
+                            "velocity (the 'track' default always predicts)")
     match.add_argument("--match-iterations", type=_int_at_least(1, 100), metavar="N",
                        help=f"partition/refit rounds per frame for 'track' (default {d.match.iterations})")
     ident = run.add_argument_group("step 3: body-part identification")

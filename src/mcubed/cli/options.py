@@ -133,8 +133,11 @@ def parameters_from_args(args: argparse.Namespace):
     }.items() if v is not None}
     if args.surface_fit:
         fit["solid"] = False
-    match = {k: v for k, v in {"method": args.matching, "iterations": args.match_iterations}.items()
+    match = {k: v for k, v in {"method": args.matching, "iterations": args.match_iterations,
+                               "distance": args.match_distance}.items()
              if v is not None}
+    if args.match_predict:
+        match["predict"] = True
     ident = {k: v for k, v in {"grouping": args.grouping, "curve": args.curve,
                                "noise_factor": args.noise_factor, "t_sp": args.t_sp}.items()
              if v is not None}
