@@ -23,11 +23,16 @@ from pathlib import Path
 import numpy as np
 
 from mcubed.bvh import read_bvh
-from mcubed.evaluate import correspondence_bodies, evaluate, format_evaluation, mesh_reconstruction
+from mcubed.evaluate import (
+    correspondence_bodies,
+    evaluate,
+    format_evaluation,
+    mesh_reconstruction,
+)
 from mcubed.export import motion_arrays
+from mcubed.mesh_files import load_mesh_sequence, mesh_sequence_volumes
 from mcubed.pipeline import run
 from mcubed.synth.bvh_body import bvh_model
-from mcubed.mesh_files import load_mesh_sequence, mesh_sequence_volumes
 from mcubed.synth.render import render_sequence
 from mcubed.volumes import VolumeSequence
 

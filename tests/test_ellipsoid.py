@@ -4,13 +4,24 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from analytic import (
+    box_surface_points,
+    ellipsoid_surface_points,
+    random_rotation,
+    voxel_points,
+    voxelize_ellipsoids,
+)
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from analytic import (box_surface_points, ellipsoid_surface_points, random_rotation,
-                      voxel_points, voxelize_ellipsoids)
-from mcubed.ellipsoid import (EllipsoidSet, fit_ellipsoids, fitting_error, radial_distance,
-                              rotation_to_quaternion, segment_moments)
+from mcubed.ellipsoid import (
+    EllipsoidSet,
+    fit_ellipsoids,
+    fitting_error,
+    radial_distance,
+    rotation_to_quaternion,
+    segment_moments,
+)
 
 
 def _one(points):

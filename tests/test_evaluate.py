@@ -9,7 +9,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from mcubed.errors import InputError
-from mcubed.evaluate import KEY_JOINT_WORDS, evaluate, evaluation_dict, format_evaluation
+from mcubed.evaluate import (
+    KEY_JOINT_WORDS,
+    evaluate,
+    evaluation_dict,
+    format_evaluation,
+)
 from mcubed.groundtruth import GroundTruth
 from mcubed.output import save_npz
 

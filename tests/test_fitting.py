@@ -4,9 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from analytic import purity, random_rotation, voxel_points, voxelize_ellipsoids
-from mcubed.fitting import FitParameters, Thresholds, adjacency, fit_pieces, merge_stage, split_stage
+
+from mcubed.fitting import (
+    FitParameters,
+    Thresholds,
+    adjacency,
+    fit_pieces,
+    merge_stage,
+    split_stage,
+)
 
 I3 = np.eye(3)
 

@@ -9,7 +9,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from mcubed.bvh import bvh_axes
-from mcubed.gltf import MAX_INFLUENCES, gltf_document, reference_skin, skin_weights, subject_mesh, write_glb
+from mcubed.gltf import (
+    MAX_INFLUENCES,
+    gltf_document,
+    reference_skin,
+    skin_weights,
+    subject_mesh,
+    write_glb,
+)
 
 VOXEL = 0.02
 ORIGIN = np.array([1.0, -2.0, 0.5])

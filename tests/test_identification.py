@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from analytic import axis_angle
-from mcubed.identification import (IdentifyParameters, identify_bodies, rigidity_integrals,
-                                   threshold_from_statistics)
+
+from mcubed.identification import (
+    IdentifyParameters,
+    identify_bodies,
+    rigidity_integrals,
+    threshold_from_statistics,
+)
 
 T = 40
 

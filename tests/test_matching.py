@@ -4,12 +4,20 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from analytic import axis_angle, random_rotation, voxel_points, voxelize_ellipsoids
+
 from mcubed.ellipsoid import EllipsoidSet
 from mcubed.fitting import FitParameters, fit_pieces, split_stage
-from mcubed.matching import (MatchParameters, Paths, align_axes, assign, match_cost, match_frame_paper, predict,
-                             track_frame)
+from mcubed.matching import (
+    MatchParameters,
+    Paths,
+    align_axes,
+    assign,
+    match_cost,
+    match_frame_paper,
+    predict,
+    track_frame,
+)
 
 SHAPE = (64, 64, 64)
 CENTRE = np.array([32.0, 32.0, 32.0])

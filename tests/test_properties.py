@@ -13,10 +13,10 @@ merge stages and the tracking; the invariants below must hold for every one:
 from __future__ import annotations
 
 import numpy as np
+from analytic import axis_angle, random_rotation, voxel_points, voxelize_ellipsoids
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from analytic import axis_angle, random_rotation, voxel_points, voxelize_ellipsoids
 from mcubed.fitting import FitParameters, Thresholds, merge_stage, split_stage
 from mcubed.matching import MatchParameters, track_frame
 

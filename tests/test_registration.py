@@ -6,11 +6,17 @@ import inspect
 
 import numpy as np
 import pytest
+from analytic import axis_angle, rotation_angle_deg
 from scipy.spatial import cKDTree
 
-from analytic import axis_angle, rotation_angle_deg
 from mcubed.bodies import BodyMotion
-from mcubed.registration import RegistrationParameters, Templates, register_frame, register_sequence, rodrigues
+from mcubed.registration import (
+    RegistrationParameters,
+    Templates,
+    register_frame,
+    register_sequence,
+    rodrigues,
+)
 from mcubed.surface import frame_voxels
 
 # register_frame takes the frame's surface voxels, or (newer) their search tree; and

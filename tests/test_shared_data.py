@@ -25,7 +25,6 @@ from mcubed.pipeline import Parameters, run
 from mcubed.volumes import VolumeSequence
 
 
-
 def shared_folder() -> Path:
     """Where the shared recordings are: ``$MCUBED_SHARED_DATA`` or ``../shared/data``."""
     default = Path(__file__).resolve().parents[1].parent / "shared" / "data"

@@ -4,11 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from analytic import axis_angle, random_rotation
+
 from mcubed.bodies import BodyMotion
-from mcubed.skeleton import (Skeleton, build_skeleton, contact_counts, forward_joint_positions,
-                             solve_joint, spanning_tree)
+from mcubed.skeleton import (
+    Skeleton,
+    build_skeleton,
+    contact_counts,
+    forward_joint_positions,
+    solve_joint,
+    spanning_tree,
+)
 
 T = 50
 

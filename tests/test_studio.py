@@ -15,10 +15,25 @@ from mcubed.studio.calibration_files import (
     read_projection_matrix,
     write_filestorage,
 )
-from mcubed.studio.cameras import Camera, cameras_to_json, ring_cameras, write_cameras_json
+from mcubed.studio.cameras import (
+    Camera,
+    cameras_to_json,
+    ring_cameras,
+    write_cameras_json,
+)
 from mcubed.studio.dataset import open_studio
-from mcubed.studio.ellipsoid_masks import Ellipsoid, ellipsoid_masks, inside_ellipsoids, random_ellipsoids
-from mcubed.studio.hull_sequence import CarveOptions, common_view_box, parse_grid, studio_volumes
+from mcubed.studio.ellipsoid_masks import (
+    Ellipsoid,
+    ellipsoid_masks,
+    inside_ellipsoids,
+    random_ellipsoids,
+)
+from mcubed.studio.hull_sequence import (
+    CarveOptions,
+    common_view_box,
+    parse_grid,
+    studio_volumes,
+)
 from mcubed.studio.silhouettes import BackgroundModel, silhouette, subtract_background
 from mcubed.studio.visual_hull import VisualHull, brute_force_hull, near_silhouette_edge
 from mcubed.volumes import Grid, open_volumes

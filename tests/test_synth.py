@@ -10,10 +10,21 @@ from scipy import ndimage
 
 from mcubed.groundtruth import GroundTruth
 from mcubed.mesh_files import load_mesh_sequence, mesh_sequence_volumes
-from mcubed.synth.model import ArticulatedModel, Primitive, SyntheticSequence, axis_rotation, rotation_angle
+from mcubed.synth.model import (
+    ArticulatedModel,
+    Primitive,
+    SyntheticSequence,
+    axis_rotation,
+    rotation_angle,
+)
 from mcubed.synth.render import render_sequence, write_sequence
 from mcubed.synth.subjects import SUBJECTS, human, quadruped, robot_arm
-from mcubed.synth.voxelize import fit_grid, voxelize_mesh, voxelize_model, voxelize_primitives
+from mcubed.synth.voxelize import (
+    fit_grid,
+    voxelize_mesh,
+    voxelize_model,
+    voxelize_primitives,
+)
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 HORSE = SHARED / "horse_gallop_mesh_sequence.npz"

@@ -16,8 +16,14 @@ from mcubed.groundtruth import GroundTruth
 from mcubed.mesh_files import MeshSequence
 from mcubed.studio.cameras import Camera, read_cameras_json, ring_cameras
 from mcubed.studio.raster import rasterize
-from mcubed.studio.render import (NOISE_STD, StudioRenderer, mesh_subject, model_subject,
-                                  render_studio, studio_cameras)
+from mcubed.studio.render import (
+    NOISE_STD,
+    StudioRenderer,
+    mesh_subject,
+    model_subject,
+    render_studio,
+    studio_cameras,
+)
 from mcubed.studio.space_carving import estimate_noise, mask_hull, space_carve
 from mcubed.synth.model import ArticulatedModel, Primitive, SyntheticSequence
 from mcubed.synth.subjects import SUBJECTS

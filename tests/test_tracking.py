@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-
 from analytic import rotation_angle_deg
+
 from mcubed.bodies import BodyMotion
 from mcubed.registration import FrameSurfaces, RegistrationParameters, Templates
 from mcubed.surface import frame_voxels

@@ -43,7 +43,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .bvh import BvhMotion, BvhSkeleton, bvh_axes, matrix_to_euler, motion_from_transforms, unwrap_euler, write_bvh
+from .bvh import (
+    BvhMotion,
+    BvhSkeleton,
+    bvh_axes,
+    matrix_to_euler,
+    motion_from_transforms,
+    unwrap_euler,
+    write_bvh,
+)
 from .ellipsoid import rotation_to_quaternion
 from .matching import Paths
 from .output import atomic_directory, atomic_file, save_npz

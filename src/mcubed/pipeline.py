@@ -67,7 +67,6 @@ from .matching import (
 from .naming import body_names
 from .parallel import DaskEngine, Processes, Threads
 from .progress import progress
-from .smoothing import smooth_motion
 from .refinement import RefineParameters, merge_and_prune, refine_bodies
 from .registration import (
     FrameSurfaces,
@@ -83,6 +82,7 @@ from .skeleton import (
     forward_joint_positions,
     paper_joints,
 )
+from .smoothing import smooth_motion
 from .surface import frame_voxels, occupancy_crop, occupied_voxels
 from .tracking import TrackingParameters, track_fast_bodies
 from .volumes import Grid, VolumeSequence

@@ -26,7 +26,12 @@ from scipy.spatial import cKDTree
 
 from .bodies import BodyMotion
 from .parallel import map_ordered
-from .registration import FrameSurfaces, RegistrationParameters, Templates, register_frame
+from .registration import (
+    FrameSurfaces,
+    RegistrationParameters,
+    Templates,
+    register_frame,
+)
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,13 @@ import numpy as np
 
 from ..output import atomic_directory
 from .data import ReportData, load_report_data, viewer_data
-from .plots import body_palette, bone_length_figure, ellipsoid_count_figure, rigidity_figure, timing_figure
+from .plots import (
+    body_palette,
+    bone_length_figure,
+    ellipsoid_count_figure,
+    rigidity_figure,
+    timing_figure,
+)
 
 __all__ = ["render_report", "report_title", "serve", "write_report"]
 

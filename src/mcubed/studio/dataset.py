@@ -28,7 +28,11 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError, reason
-from .calibration_files import FILESTORAGE_SUFFIXES, read_filestorage, read_projection_matrix
+from .calibration_files import (
+    FILESTORAGE_SUFFIXES,
+    read_filestorage,
+    read_projection_matrix,
+)
 from .cameras import Camera, read_cameras_json
 
 __all__ = [

@@ -28,7 +28,13 @@ from ..errors import InputError, McubedError, ParameterError
 from ..volumes import DEFAULT_FPS, MAX_VOXELS_PER_FRAME, Grid, VolumeSequence, make_grid
 from .cameras import Camera
 from .dataset import Studio, open_studio
-from .silhouettes import STATS_FRAMES, BackgroundModel, SilhouetteOptions, sample_indices, silhouette
+from .silhouettes import (
+    STATS_FRAMES,
+    BackgroundModel,
+    SilhouetteOptions,
+    sample_indices,
+    silhouette,
+)
 from .visual_hull import VisualHull
 
 __all__ = ["CarveOptions", "CarvedFrames", "StudioCarver", "common_view_box", "parse_grid",
