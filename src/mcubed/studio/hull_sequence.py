@@ -26,6 +26,7 @@ import numpy as np
 
 from ..errors import InputError, McubedError, ParameterError
 from ..volumes import DEFAULT_FPS, MAX_VOXELS_PER_FRAME, Grid, VolumeSequence, make_grid
+from ..voxelize import fit_grid_voxel_size
 from .cameras import Camera
 from .dataset import Studio, open_studio
 from .silhouettes import (
@@ -117,11 +118,11 @@ def common_view_box(cameras: list[Camera]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _box_grid(lo, hi, resolution: int, fps: float, up: int, voxel_size: float | None = None) -> Grid:
+    """The grid of cubic voxels around a world box: of ``voxel_size``, or
+    ``resolution`` voxels along its longest side."""
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     size = voxel_size if voxel_size is not None else float(np.max(hi - lo)) / resolution
-    shape = np.maximum(np.ceil((hi - lo) / size).astype(int), 1)
-    origin = 0.5 * (lo + hi) - 0.5 * (shape - 1) * size
-    return make_grid(tuple(int(n) for n in shape), origin, size, fps, up)
+    return fit_grid_voxel_size(lo, hi, size, margin=0.0, fps=fps, up=up)
 
 
 @dataclass
