@@ -15,6 +15,7 @@ from mcubed.matching import (
     assign,
     match_cost,
     match_frame_paper,
+    normalised_radius,
     predict,
     track_frame,
 )
@@ -173,6 +174,22 @@ def test_assign_takes_the_relatively_deepest_ellipsoid():
                     [8.5, 0, 0],    # 1.06 for 0, 0.75 for 1
                     [10.0, 1.0, 0], [-3.0, 0.0, 0.5], [50.0, 0, 0]])
     assert assign(pts, ell).tolist() == [0, 1, 1, 0, 0]  # far points: smallest normalised radius
+
+
+def test_assign_equals_the_brute_force_depths_within_groups():
+    """The monomial product gives each point the ellipsoid of its own group with
+    the smallest normalised radius, as computing every radius would."""
+    rng = np.random.default_rng(3)
+    k = 9
+    ell = EllipsoidSet(rng.uniform(0, 40, (k, 3)), np.stack([random_rotation(rng) for _ in range(k)]),
+                       rng.uniform(2, 9, (k, 3)), np.ones(k, int), np.zeros(k))
+    pts = rng.uniform(-5, 45, (500, 3))
+    ell_group = np.array([0, 0, 0, 1, 1, 2, 2, 2, 2])
+    point_group = rng.integers(0, 3, len(pts))
+    depth = normalised_radius(pts, ell)
+    assert np.array_equal(assign(pts, ell), np.argmin(depth, axis=1))
+    depth[point_group[:, None] != ell_group[None, :]] = np.inf
+    assert np.array_equal(assign(pts, ell, point_group, ell_group), np.argmin(depth, axis=1))
 
 
 def test_align_axes_undoes_permutations_and_flips():

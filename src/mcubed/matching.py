@@ -170,14 +170,22 @@ def assign(points: np.ndarray, ell: EllipsoidSet, point_group: np.ndarray | None
         groups = np.unique(ell_group)
         coef.append(np.where(ell_group[:, None] == groups[None, :], 0.0, _OTHER_GROUP))
     coef = np.concatenate(coef, axis=1)  # [K, 10 + groups]
+    n_mono = coef.shape[1]
     chunk = max(1, (1 << 22) // k)  # bounds the [points, K] block
     for s in range(0, n, chunk):
-        xs = x[s : s + chunk]
-        mono = [xs * xs, xs[:, [0, 0, 1]] * xs[:, [1, 2, 2]], xs, np.ones((len(xs), 1))]
+        # The monomials are built as rows (contiguous), then used transposed:
+        # joining [N, 3] blocks column-wise costs NumPy ten times as much.
+        xs = np.ascontiguousarray(x[s : s + chunk].T)
+        mono = np.empty((n_mono, xs.shape[1]))
+        np.multiply(xs, xs, out=mono[0:3])
+        np.multiply(xs[0], xs[1], out=mono[3])
+        np.multiply(xs[0], xs[2], out=mono[4])
+        np.multiply(xs[1], xs[2], out=mono[5])
+        mono[6:9] = xs
+        mono[9] = 1.0
         if point_group is not None:
-            mono.append((point_group[s : s + chunk, None] == groups[None, :]).astype(float))
-        q = np.concatenate(mono, axis=1) @ coef.T
-        label[s : s + chunk] = np.argmin(q, axis=1)
+            mono[10:] = point_group[None, s : s + chunk] == groups[:, None]
+        label[s : s + chunk] = np.argmin(mono.T @ coef.T, axis=1)
     return label
 
 

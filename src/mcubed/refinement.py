@@ -286,7 +286,7 @@ def refine_bodies(
 
 
 def _one_body(points, normals, labels, small, large, motion, surfaces, probe, reg, params, tol,
-              own_u) -> bool:
+              own_u) -> tuple[bool, np.ndarray, np.ndarray]:
     """Whether one rigid pose per frame explains the surfaces of two bodies.
 
     The pose is registered to both bodies' surface voxels together, starting
@@ -296,11 +296,18 @@ def _one_body(points, normals, labels, small, large, motion, surfaces, probe, re
     own axis of symmetry shows only in its asymmetric minority of voxels.
     ``own_u`` is the inconsistency of every surface voxel under its own body's
     pose, kept up to date by the caller.
+
+    Returns
+    -------
+    same : bool
+    tested, carried : ndarray
+        The smaller body's surface voxels tested and their inconsistency under
+        the larger body's pose (what they get if the two join).
     """
     sel_s = np.flatnonzero(labels == small)
     sel_l = np.flatnonzero(labels == large)
     if sel_s.size == 0 or sel_l.size == 0:
-        return True
+        return True, np.zeros(0, np.intp), np.zeros(0)
 
     def thin(idx):
         return idx if idx.size <= reg.max_template_points else idx[
@@ -316,13 +323,13 @@ def _one_body(points, normals, labels, small, large, motion, surfaces, probe, re
     by_l = inconsistency(points[sel_s], np.full(sel_s.size, large), motion, surfaces, probe, params.quantile)
     extra_by_l = (by_l > tol).mean() - (own_s > tol).mean()
     if extra_by_l > 0.25:
-        return False
+        return False, sel_s, by_l
     # The larger body's own pose is itself one pose for both: it adds nothing
     # unexplained to the larger body, so if it adds little to the smaller one the
     # test is passed without registering (most candidates are slivers the
     # identification split off a body).
     if extra_by_l <= params.merge_extra:
-        return True
+        return True, sel_s, by_l
     both = np.concatenate([sel_s, sel_l])
     tpl = Templates(points[both], normals[both], np.zeros(both.size, np.int64), 1)
 
@@ -340,7 +347,7 @@ def _one_body(points, normals, labels, small, large, motion, surfaces, probe, re
     n_s = sel_s.size
     extra_s = u_joint[:n_s].mean() - u_own[:n_s].mean()
     extra_l = u_joint[n_s:].mean() - u_own[n_s:].mean()
-    return bool(extra_s <= params.merge_extra and extra_l <= params.merge_extra)
+    return bool(extra_s <= params.merge_extra and extra_l <= params.merge_extra), sel_s, by_l
 
 
 def merge_and_prune(
@@ -400,9 +407,9 @@ def merge_and_prune(
     u = inconsistency(surf_points, labels[surface], motion, surfaces, probe, params.quantile)
     tol = max(params.noise_factor * float(np.median(u)), params.min_voxels)
     rejected: set[tuple[int, int]] = set()
+    contact = contact_counts(occupied, labels, n)
     while alive.sum() > 1:
         sizes = np.bincount(labels, minlength=n)
-        contact = contact_counts(occupied, labels, n)
         pairs = sorted(
             ((a, b) for a in range(n) for b in range(a + 1, n)
              if alive[a] and alive[b] and contact[a, b] > 0 and (a, b) not in rejected),
@@ -411,13 +418,19 @@ def merge_and_prune(
         merged = False
         for a, b in pairs:
             small, large = (a, b) if sizes[a] < sizes[b] else (b, a)
-            if _one_body(surf_points, normals, labels[surface], small, large, motion, surfaces, probe,
-                         reg, params, tol, u):
+            same, tested, carried = _one_body(surf_points, normals, labels[surface], small, large, motion,
+                                              surfaces, probe, reg, params, tol, u)
+            if same:
+                # The joined voxels now move with the larger body (the test
+                # measured that for those it looked at; it is per voxel).
                 moved = labels[surface] == small
-                # The joined voxels now move with the larger body.
-                u[moved] = inconsistency(surf_points[moved], np.full(int(moved.sum()), large), motion,
-                                         surfaces, probe, params.quantile)
+                u[tested] = carried
+                moved[tested] = False
+                if moved.any():
+                    u[moved] = inconsistency(surf_points[moved], np.full(int(moved.sum()), large), motion,
+                                             surfaces, probe, params.quantile)
                 labels = np.where(labels == small, large, labels)
+                _join_contact(contact, small, large)
                 into[into == small] = large
                 alive[small] = False
                 merged = True
@@ -457,8 +470,19 @@ def _absorb_small(occupied: np.ndarray, labels: np.ndarray, alive: np.ndarray, i
         into[into == b] = target
         alive[b] = False
         sizes = np.bincount(labels, minlength=n)
-        contact = contact_counts(occupied, labels, n)
+        _join_contact(contact, b, target)
     return labels
+
+
+def _join_contact(contact: np.ndarray, gone: int, into: int) -> None:
+    """Update touching-pair counts (`contact_counts`) in place when body ``gone``
+    joins body ``into``: its contacts become the other's, and the pairs between
+    the two are inside one body now."""
+    contact[into] += contact[gone]
+    contact[:, into] += contact[:, gone]
+    contact[gone] = 0
+    contact[:, gone] = 0
+    contact[into, into] = 0
 
 
 def _renumber(labels, motion, alive, into):
