@@ -117,16 +117,18 @@ def segment_moments(points: np.ndarray, labels: np.ndarray, k: int, weights: np.
     """
     counts = np.bincount(labels, weights, minlength=k).astype(float)
     safe = np.maximum(counts, 1e-12)
-    pw = points if weights is None else points * weights[:, None]
-    centers = np.stack([np.bincount(labels, pw[:, i], k) for i in range(3)], axis=1) / safe[:, None]
+    # Coordinates as contiguous rows [3, N]: every sum below reads one.
+    rows = np.ascontiguousarray(np.asarray(points).T)
+    pw = rows if weights is None else rows * weights
+    centers = np.stack([np.bincount(labels, pw[i], k) for i in range(3)], axis=1) / safe[:, None]
     # Second moments about the centroid (subtracting the centroid first keeps the
     # sums well conditioned for far-off grids).
-    d = points - centers[labels]
-    dw = d if weights is None else d * weights[:, None]
+    d = rows - centers.T[:, labels]
+    dw = d if weights is None else d * weights
     cov = np.empty((k, 3, 3))
     for i in range(3):
         for j in range(i, 3):
-            s = np.bincount(labels, d[:, i] * dw[:, j], k) / safe
+            s = np.bincount(labels, d[i] * dw[j], k) / safe
             cov[:, i, j] = s
             cov[:, j, i] = s
     return np.rint(counts).astype(np.int64), centers, cov
