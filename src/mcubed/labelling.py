@@ -28,6 +28,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from .bodies import BodyMotion
+from .parallel import map_ordered
 
 
 @dataclass
@@ -61,12 +62,11 @@ class ReferenceLabels:
                     margin: int = 6) -> "ReferenceLabels":
         """Fields of the bodies whose reference voxels ``occupied`` carry ``labels``."""
         occupied = np.asarray(occupied, dtype=np.int64)
-        fields = []
-        for b in range(n_bodies):
+
+        def field_of(b: int) -> BodyField:
             pts = occupied[labels == b]
             if len(pts) == 0:
-                fields.append(BodyField(np.zeros(3, np.int64), np.full((1, 1, 1), -np.inf, np.float32)))
-                continue
+                return BodyField(np.zeros(3, np.int64), np.full((1, 1, 1), -np.inf, np.float32))
             lo = pts.min(axis=0) - margin
             shape = tuple(pts.max(axis=0) - lo + margin + 1)
             mask = np.zeros(shape, bool)
@@ -74,8 +74,10 @@ class ReferenceLabels:
             mask[rel[:, 0], rel[:, 1], rel[:, 2]] = True
             inside = ndimage.distance_transform_edt(mask)
             outside = ndimage.distance_transform_edt(~mask)
-            fields.append(BodyField(lo, np.where(mask, inside, -outside).astype(np.float32)))
-        return cls(fields=fields, n_bodies=n_bodies)
+            return BodyField(lo, np.where(mask, inside, -outside).astype(np.float32))
+
+        # One distance transform pair per body, on threads (outside the GIL).
+        return cls(fields=list(map_ordered(field_of, range(n_bodies))), n_bodies=n_bodies)
 
     def depth(self, b: int, points: np.ndarray) -> np.ndarray:
         """Signed depth of (fractional) voxel positions in body ``b``'s reference
@@ -150,10 +152,11 @@ def refine_reference_labels(
     x = occupied.astype(float)
     score = np.full((len(x), n_bodies), -np.inf)
     pad = int(np.ceil(reach)) + 1
-    for b in range(n_bodies):
+
+    def body_score(b: int) -> tuple[np.ndarray, np.ndarray]:
         mine = occupied[labels == b]
         if len(mine) == 0:
-            continue
+            return np.zeros(0, np.intp), np.zeros(0)
         # Candidates: voxels within ``reach`` of the body's own.
         corner = mine.min(axis=0) - pad
         mask = np.zeros(tuple(mine.max(axis=0) - corner + pad + 1), bool)
@@ -165,7 +168,12 @@ def refine_reference_labels(
         for t, (lo, crop) in frames.items():
             moved = pts @ motion.rotations[t, b].T + motion.translations[t, b]
             inside += lookup(crop, lo, moved, False)
-        score[cand, b] = inside / max(len(frames), 1)
+        return cand, inside / max(len(frames), 1)
+
+    # Bodies are independent: threads (the distance transforms and the large
+    # lookups run outside the GIL).
+    for b, (cand, col) in enumerate(map_ordered(body_score, range(n_bodies))):
+        score[cand, b] = col
     # Voxels one body explains best are that body's core; a voxel several bodies
     # explain equally well (near a joint, where all their motions keep it inside)
     # goes to the nearest core among them, so the boundary falls between the
