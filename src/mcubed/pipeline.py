@@ -65,7 +65,7 @@ from .matching import (
     track_frame,
 )
 from .naming import body_names
-from .parallel import DaskEngine, Processes, Threads
+from .parallel import DaskEngine, Processes, Threads, map_ordered
 from .progress import progress
 from .refinement import RefineParameters, merge_and_prune, refine_bodies
 from .registration import (
@@ -640,7 +640,8 @@ def _run(volumes: VolumeSequence, params: Parameters, show_progress: bool, engin
     motion, _ = register_sequence(templates, surfaces, motion, reg, engine=engine, show=show_progress)
     probe = np.unique(np.linspace(0, t_count - 1, min(t_count, params.refine.probe_frames)).round().astype(int))
     probe = [int(t) for t in probe if t != 0]
-    crops = {t: occupancy_crop(volumes.frame(t)) for t in probe}
+    # Reading (and cleaning) the probe frames is independent work: threads.
+    crops = dict(zip(probe, map_ordered(lambda t: occupancy_crop(volumes.frame(t)), probe)))
     ref_labels, motion = refine_bodies(ref_occupied, ref_voxels.surface, normals0, ref_labels, motion,
                                        surfaces, crops, reg, params.refine)
     ref_labels, motion, mapping = merge_and_prune(ref_occupied, ref_voxels.surface, normals0, ref_labels,
@@ -662,7 +663,7 @@ def _run(volumes: VolumeSequence, params: Parameters, show_progress: bool, engin
         return build_skeleton(
             motion,
             [samples.points[t] for t in contact_frames],
-            [label_frame(samples.points[t], reference, motion, t) for t in contact_frames],
+            list(map_ordered(lambda t: label_frame(samples.points[t], reference, motion, t), contact_frames)),
             ref_occupied,
             ref_labels,
             sizes,
