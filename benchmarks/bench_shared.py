@@ -10,7 +10,8 @@
 
 Usage::
 
-    python benchmarks/bench_shared.py [--resolution 128] [--cmu-voxel 0.02] [--data ../shared/data]
+    python benchmarks/bench_shared.py [--resolution 128] [--cmu-voxel 0.02] [--cmu-step 4]
+                                      [--only horse|cmu] [--data ../shared/data]
 """
 
 from __future__ import annotations
@@ -76,9 +77,9 @@ def horse(data: Path, resolution: int) -> None:
           f"rigid motions: {cmp['recovered_segmentation_error']:.1f} ‰")
 
 
-def cmu(data: Path, voxel_size: float) -> None:
+def cmu(data: Path, voxel_size: float, frame_step: int = 4) -> None:
     take = read_bvh(data / "cmu_131_01_walk.bvh")
-    seq = bvh_model(take, frame_step=4)
+    seq = bvh_model(take, frame_step=frame_step)
     occ, grid, gt = render_sequence(seq, voxel_size=voxel_size)
     start = time.perf_counter()
     result = run(VolumeSequence.from_array(occ, grid, source="cmu"))
@@ -95,14 +96,19 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--resolution", type=int, default=128, help="grid size for the horse")
     ap.add_argument("--cmu-voxel", type=float, default=0.02, help="voxel size for the CMU walk (m)")
+    ap.add_argument("--cmu-step", type=int, default=4,
+                    help="keep every n-th frame of the 120 fps walk (4: 30 fps, 1: all)")
+    ap.add_argument("--only", choices=("horse", "cmu"), help="run one of the two recordings")
     ap.add_argument("--data", default=os.environ.get("MCUBED_SHARED_DATA", str(DEFAULT_DATA)))
     args = ap.parse_args(argv)
     data = Path(args.data)
     if not data.is_dir():
         print(f"{data}: no shared data folder; nothing to do")
         return 0
-    horse(data, args.resolution)
-    cmu(data, args.cmu_voxel)
+    if args.only != "cmu":
+        horse(data, args.resolution)
+    if args.only != "horse":
+        cmu(data, args.cmu_voxel, args.cmu_step)
     return 0
 
 
