@@ -13,16 +13,25 @@ alternating, ``--repeat`` rounds:
 Usage::
 
     python benchmarks/bench_workers.py [--resolution 128] [--frames 90] [--workers 2] [--repeat 7]
+    python benchmarks/bench_workers.py --machine     # what the cores give, without mcubed
 
 The results of the stages do not depend on the number of workers (checked here).
+
+``--machine`` measures the ceiling instead: the kinds of work the stages are made
+of (KD-tree queries of a voxel surface, many small NumPy operations, plain
+Python arithmetic), each run by one process and then by ``--workers`` separate
+processes at once, the same work in each; no GIL is shared, so what is left of
+the ideal speed-up is what the cores and their shared caches and memory allow.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import time
 
 import numpy as np
+from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
 from mcubed import pipeline
@@ -38,6 +47,45 @@ def _timed(fn) -> tuple[float, object]:
     return time.perf_counter() - start, out
 
 
+def _kd_queries(rounds: int) -> None:
+    rng = np.random.default_rng(0)
+    surface = np.round(rng.uniform(0, 100, (5600, 3)))  # a frame's surface voxels, roughly
+    queries = surface[rng.choice(len(surface), 2800)] + rng.normal(0, 0.5, (2800, 3))
+    tree = cKDTree(surface, leafsize=32)
+    for _ in range(rounds):
+        tree.query(queries, k=1)
+
+
+def _small_numpy(rounds: int) -> None:
+    x = np.random.default_rng(0).normal(size=(16, 250, 3))  # padded body templates
+    for _ in range(rounds * 30):
+        x = 0.5 * (x * 1.5 + 0.3)
+
+
+def _python(rounds: int) -> None:
+    total = 0
+    for i in range(rounds * 20000):
+        total += i * i
+
+
+def machine(workers: int, repeat: int) -> int:
+    """Speed-up of ``workers`` processes doing the same work at once over one."""
+    kinds = {"KD-tree queries": (_kd_queries, 300), "small NumPy calls": (_small_numpy, 1500),
+             "Python arithmetic": (_python, 150)}
+    print(f"{workers} processes at once against one, the same work in each; medians of {repeat}")
+    ctx = multiprocessing.get_context("fork")
+    with ctx.Pool(workers) as pool:
+        pool.map(int, range(workers))  # started
+        for name, (fn, rounds) in kinds.items():
+            ratios = []
+            for _ in range(repeat):
+                one, _ = _timed(lambda: [fn(rounds) for _ in range(workers)])
+                many, _ = _timed(lambda: pool.map(fn, [rounds] * workers, chunksize=1))
+                ratios.append(one / many)
+            print(f"  {name:18s} speed-up {np.median(ratios):4.2f}x (ideal {workers})")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--subject", default="human", choices=sorted(SUBJECTS))
@@ -47,7 +95,11 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=7)
     ap.add_argument("--engine", choices=("threads", "processes"), default="threads",
                     help="what runs the per-frame tasks (mcubed.parallel)")
+    ap.add_argument("--machine", action="store_true",
+                    help="measure what the cores give for the stages' kinds of work, without mcubed")
     args = ap.parse_args(argv)
+    if args.machine:
+        return machine(args.workers, args.repeat)
 
     occ, grid, _ = render_sequence(SUBJECTS[args.subject](n_frames=args.frames), resolution=args.resolution)
     volumes = VolumeSequence.from_array(occ, grid, source=args.subject)
