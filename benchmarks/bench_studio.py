@@ -19,8 +19,17 @@ Usage::
 
     python benchmarks/bench_studio.py [--subject cmu|human|robot_arm|quadruped]
         [--cameras 8] [--size 640x480] [--voxel-size 0.02] [--frames N] [--studio DIR]
+    python benchmarks/bench_studio.py --robustness [...]
 
 ``--studio DIR`` keeps the rendered studio there and reuses it when it exists.
+
+``--robustness`` runs the default pipeline on the same grid through degraded
+acquisitions instead, one row each: the clean studio; silhouette noise, a
+random 1 % and 5 % of each image's pixels flipped in the background
+subtraction's raw foreground before the usual morphological cleaning
+(`mcubed.studio.silhouettes.clean_mask`); one camera dropped (the first); and a
+1-pixel calibration error (each camera's principal point moved by one pixel in
+a random direction, the images left as they are).
 """
 
 from __future__ import annotations
@@ -31,16 +40,19 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from mcubed.bvh import read_bvh
 from mcubed.evaluate import evaluate
 from mcubed.export import motion_arrays
 from mcubed.pipeline import Parameters, run
 from mcubed.studio.dataset import open_studio
-from mcubed.studio.hull_sequence import CarveOptions, write_carved
+from mcubed.studio.hull_sequence import CarveOptions, StudioCarver, write_carved
 from mcubed.studio.render import model_subject, render_studio
+from mcubed.studio.silhouettes import clean_mask, subtract_background
 from mcubed.synth.bvh_body import bvh_model
 from mcubed.synth.subjects import SUBJECTS
-from mcubed.volumes import open_volumes
+from mcubed.volumes import VolumeSequence, open_volumes
 
 DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -58,6 +70,73 @@ def _subject(args):
     return SUBJECTS[args.subject](n_frames=args.frames or 60, seed=args.seed)
 
 
+def _carved(carver: StudioCarver, masks_of) -> np.ndarray:
+    """Every frame's visual hull [T, X, Y, Z] from ``masks_of(t)``."""
+    grid = carver.grid
+    out = np.empty((carver.studio.n_frames,) + grid.shape, dtype=bool)
+    for t in range(carver.studio.n_frames):
+        out[t] = carver.carve(t, masks_of(t))
+    return out
+
+
+def _flipped(carver: StudioCarver, fraction: float, seed: int):
+    """Silhouettes of frame t with ``fraction`` of the raw foreground's pixels flipped."""
+    st, opts = carver.studio, carver.options.silhouettes
+
+    def masks_of(t: int) -> list[np.ndarray]:
+        out = []
+        for i, model in enumerate(carver.models):
+            raw, _ = subtract_background(st.image(i, t), model, opts)
+            rng = np.random.default_rng([seed, t, i])
+            flip = rng.choice(raw.size, int(round(fraction * raw.size)), replace=False)
+            raw = raw.copy().reshape(-1)
+            raw[flip] = ~raw[flip]
+            out.append(clean_mask(raw.reshape(carver.studio.cameras[i].height, -1), opts))
+        return out
+
+    return masks_of
+
+
+def robustness(studio, studio_dir: Path, voxel_size: float, seed: int) -> None:
+    """The default pipeline through degraded acquisitions (see the module notes)."""
+    clean = StudioCarver(studio, CarveOptions(voxel_size=voxel_size))
+    grid, models = clean.grid, clean.models
+    rng = np.random.default_rng(seed)
+    shifted = []
+    for cam in studio.cameras:
+        k = cam.K.copy()
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        k[0, 2] += np.cos(angle)
+        k[1, 2] += np.sin(angle)
+        shifted.append(replace(cam, K=k))
+    dropped = replace(studio, cameras=studio.cameras[1:], images=studio.images[1:],
+                      backgrounds=studio.backgrounds[1:])
+    cases = {
+        "clean": (clean, clean.masks),
+        "1 % pixels flipped": (clean, _flipped(clean, 0.01, seed)),
+        "5 % pixels flipped": (clean, _flipped(clean, 0.05, seed)),
+        "one camera dropped": None,
+        "1-pixel calibration": None,
+    }
+    print(f"  {'acquisition':21s} {'voxels':>7s} {'key found':>9s} {'key err':>8s} {'all found':>9s} "
+          f"{'err':>7s} {'F':>6s} {'bodies':>6s}")
+    for name, case in cases.items():
+        if name == "one camera dropped":
+            carver = StudioCarver(dropped, clean.options, models=models[1:], grid=grid)
+            case = (carver, carver.masks)
+        elif name == "1-pixel calibration":
+            carver = StudioCarver(replace(studio, cameras=shifted), clean.options, models=models, grid=grid)
+            case = (carver, carver.masks)
+        carver, masks_of = case
+        occupancy = _carved(carver, masks_of)
+        result = run(VolumeSequence.from_array(occupancy, carver.grid, source=name), Parameters())
+        ev = evaluate(motion_arrays(result), studio_dir / "ground_truth.npz")
+        print(f"  {name:21s} {occupancy.sum() / len(occupancy):7.0f} {ev.n_key_found:>4d}/{ev.n_key_joints:<4d} "
+              f"{_f(ev.key_mean_error_world, '.4f'):>8s} {ev.n_found:>4d}/{ev.n_gt_joints:<4d} "
+              f"{_f(ev.mean_error_world, '.4f'):>7s} {_f(ev.f_measure, '.3f'):>6s} {result.n_bodies:>6d}",
+              flush=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--subject", default=None, help="cmu (default with ../shared/data) or a built-in subject")
@@ -69,6 +148,8 @@ def main(argv=None) -> int:
     ap.add_argument("--every", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--studio", type=Path, default=None, help="keep (or reuse) the rendered studio here")
+    ap.add_argument("--robustness", action="store_true",
+                    help="the default pipeline through degraded silhouettes, cameras and calibration")
     args = ap.parse_args(argv)
     if args.subject is None:
         args.subject = "cmu" if (args.data / "cmu_131_01_walk.bvh").exists() else "human"
@@ -86,6 +167,11 @@ def main(argv=None) -> int:
         studio = open_studio(studio_dir)
         # The renderer's exact masks stay out of it: silhouettes come from the images.
         studio = replace(studio, masks=None)
+        if args.robustness:
+            print(f"{args.subject}: {studio.n_frames} frames, {len(studio.cameras)} views, "
+                  f"visual hulls at {args.voxel_size:g}")
+            robustness(studio, studio_dir, args.voxel_size, args.seed)
+            return 0
         start = time.perf_counter()
         summary = write_carved(studio, Path(tmp) / "hulls", CarveOptions(voxel_size=args.voxel_size))
         carve_ms = 1000 * (time.perf_counter() - start) / summary["frames"]
