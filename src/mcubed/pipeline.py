@@ -641,7 +641,7 @@ def _run(volumes: VolumeSequence, params: Parameters, show_progress: bool, engin
     probe = np.unique(np.linspace(0, t_count - 1, min(t_count, params.refine.probe_frames)).round().astype(int))
     probe = [int(t) for t in probe if t != 0]
     # Reading (and cleaning) the probe frames is independent work: threads.
-    crops = dict(zip(probe, map_ordered(lambda t: occupancy_crop(volumes.frame(t)), probe)))
+    crops = dict(zip(probe, map_ordered(lambda t: occupancy_crop(volumes.frame(t)), probe, params.workers)))
     ref_labels, motion = refine_bodies(ref_occupied, ref_voxels.surface, normals0, ref_labels, motion,
                                        surfaces, crops, reg, params.refine)
     ref_labels, motion, mapping = merge_and_prune(ref_occupied, ref_voxels.surface, normals0, ref_labels,
@@ -663,7 +663,8 @@ def _run(volumes: VolumeSequence, params: Parameters, show_progress: bool, engin
         return build_skeleton(
             motion,
             [samples.points[t] for t in contact_frames],
-            list(map_ordered(lambda t: label_frame(samples.points[t], reference, motion, t), contact_frames)),
+            list(map_ordered(lambda t: label_frame(samples.points[t], reference, motion, t), contact_frames,
+                             params.workers)),
             ref_occupied,
             ref_labels,
             sizes,
