@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 
 import numpy as np
 import pytest
@@ -39,6 +40,25 @@ def test_thread_count_does_not_change_the_result(arm):
     volumes = VolumeSequence.from_array(*arm, source="arm")
     _same(run(volumes, Parameters(workers=1)), run(volumes, Parameters(workers=2)))
     _same(run(volumes, Parameters(workers=1)), run(volumes, engine=Threads(3)))
+
+
+def test_one_worker_runs_everything_in_the_calling_thread(arm, monkeypatch):
+    """``workers=1`` holds for the helpers' threads too (`worker_count`): no pool is
+    ever started, and the result is the threaded one."""
+    import mcubed.parallel as parallel
+
+    volumes = VolumeSequence.from_array(*arm, source="arm")
+    threaded = run(volumes, Parameters(workers=2))
+
+    def no_pool(*a, **k):
+        raise AssertionError("a thread pool was started with workers=1")
+
+    monkeypatch.setattr(parallel, "ThreadPoolExecutor", no_pool)
+    _same(run(volumes, Parameters(workers=1)), threaded)
+    with parallel.worker_count(1):
+        here = threading.get_ident()
+        assert set(parallel.map_ordered(lambda _: threading.get_ident(), range(4))) == {here}
+    assert parallel._count(None) == parallel.default_workers()
 
 
 def _exit_worker(item):

@@ -18,6 +18,8 @@ import signal
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
+from contextvars import ContextVar
 from functools import partial
 from typing import Any, Callable, Iterable, Iterator, TypeVar
 
@@ -39,8 +41,26 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+#: Workers for calls that do not say (see `worker_count`); None: all cores.
+_WORKERS: ContextVar[int | None] = ContextVar("mcubed_workers", default=None)
+
+
+@contextmanager
+def worker_count(workers: int | None) -> Iterator[None]:
+    """Within the block, parallel work that is not given a number of workers
+    uses ``workers`` (None: all cores): a run's ``--workers`` then holds for
+    its helpers' threads too, not only for the per-frame stages."""
+    token = _WORKERS.set(workers)
+    try:
+        yield
+    finally:
+        _WORKERS.reset(token)
+
+
 def _count(workers: int | None) -> int:
-    """Workers asked for (None: all cores), at least one."""
+    """Workers asked for (None: those of `worker_count`, else all cores), at least one."""
+    if workers is None:
+        workers = _WORKERS.get()
     return default_workers() if workers is None else max(1, int(workers))
 
 

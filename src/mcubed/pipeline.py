@@ -65,7 +65,7 @@ from .matching import (
     track_frame,
 )
 from .naming import body_names
-from .parallel import DaskEngine, Processes, Threads, map_ordered
+from .parallel import DaskEngine, Processes, Threads, map_ordered, worker_count
 from .progress import progress
 from .refinement import RefineParameters, merge_and_prune, refine_bodies
 from .registration import (
@@ -575,7 +575,7 @@ def run(
     # (3×3 to a few thousand rows): a BLAS thread pool on top only fights the
     # workers for the cores (on this 2-core machine the matching stage took up
     # to 3 times longer under load with it).
-    with threadpool_limits(limits=1, user_api="blas"):
+    with threadpool_limits(limits=1, user_api="blas"), worker_count(params.workers):
         return _run(volumes, params, show_progress, engine)
 
 
@@ -641,7 +641,7 @@ def _run(volumes: VolumeSequence, params: Parameters, show_progress: bool, engin
     probe = np.unique(np.linspace(0, t_count - 1, min(t_count, params.refine.probe_frames)).round().astype(int))
     probe = [int(t) for t in probe if t != 0]
     # Reading (and cleaning) the probe frames is independent work: threads.
-    crops = dict(zip(probe, map_ordered(lambda t: occupancy_crop(volumes.frame(t)), probe, params.workers)))
+    crops = dict(zip(probe, map_ordered(lambda t: occupancy_crop(volumes.frame(t)), probe)))
     ref_labels, motion = refine_bodies(ref_occupied, ref_voxels.surface, normals0, ref_labels, motion,
                                        surfaces, crops, reg, params.refine)
     ref_labels, motion, mapping = merge_and_prune(ref_occupied, ref_voxels.surface, normals0, ref_labels,
@@ -663,8 +663,7 @@ def _run(volumes: VolumeSequence, params: Parameters, show_progress: bool, engin
         return build_skeleton(
             motion,
             [samples.points[t] for t in contact_frames],
-            list(map_ordered(lambda t: label_frame(samples.points[t], reference, motion, t), contact_frames,
-                             params.workers)),
+            list(map_ordered(lambda t: label_frame(samples.points[t], reference, motion, t), contact_frames)),
             ref_occupied,
             ref_labels,
             sizes,
