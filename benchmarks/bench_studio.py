@@ -89,9 +89,9 @@ def _flipped(carver: StudioCarver, fraction: float, seed: int):
             raw, _ = subtract_background(st.image(i, t), model, opts)
             rng = np.random.default_rng([seed, t, i])
             flip = rng.choice(raw.size, int(round(fraction * raw.size)), replace=False)
-            raw = raw.copy().reshape(-1)
-            raw[flip] = ~raw[flip]
-            out.append(clean_mask(raw.reshape(carver.studio.cameras[i].height, -1), opts))
+            flat = raw.reshape(-1).copy()
+            flat[flip] = ~flat[flip]
+            out.append(clean_mask(flat.reshape(raw.shape), opts))
         return out
 
     return masks_of
@@ -109,25 +109,20 @@ def robustness(studio, studio_dir: Path, voxel_size: float, seed: int) -> None:
         k[0, 2] += np.cos(angle)
         k[1, 2] += np.sin(angle)
         shifted.append(replace(cam, K=k))
-    dropped = replace(studio, cameras=studio.cameras[1:], images=studio.images[1:],
-                      backgrounds=studio.backgrounds[1:])
-    cases = {
-        "clean": (clean, clean.masks),
-        "1 % pixels flipped": (clean, _flipped(clean, 0.01, seed)),
-        "5 % pixels flipped": (clean, _flipped(clean, 0.05, seed)),
-        "one camera dropped": None,
-        "1-pixel calibration": None,
-    }
+    dropped = StudioCarver(replace(studio, cameras=studio.cameras[1:], images=studio.images[1:],
+                                   backgrounds=studio.backgrounds[1:]),
+                           clean.options, models=models[1:], grid=grid)
+    miscalibrated = StudioCarver(replace(studio, cameras=shifted), clean.options, models=models, grid=grid)
+    cases = [
+        ("clean", clean, clean.masks),
+        ("1 % pixels flipped", clean, _flipped(clean, 0.01, seed)),
+        ("5 % pixels flipped", clean, _flipped(clean, 0.05, seed)),
+        ("one camera dropped", dropped, dropped.masks),
+        ("1-pixel calibration", miscalibrated, miscalibrated.masks),
+    ]
     print(f"  {'acquisition':21s} {'voxels':>7s} {'key found':>9s} {'key err':>8s} {'all found':>9s} "
           f"{'err':>7s} {'F':>6s} {'bodies':>6s}")
-    for name, case in cases.items():
-        if name == "one camera dropped":
-            carver = StudioCarver(dropped, clean.options, models=models[1:], grid=grid)
-            case = (carver, carver.masks)
-        elif name == "1-pixel calibration":
-            carver = StudioCarver(replace(studio, cameras=shifted), clean.options, models=models, grid=grid)
-            case = (carver, carver.masks)
-        carver, masks_of = case
+    for name, carver, masks_of in cases:
         occupancy = _carved(carver, masks_of)
         result = run(VolumeSequence.from_array(occupancy, carver.grid, source=name), Parameters())
         ev = evaluate(motion_arrays(result), studio_dir / "ground_truth.npz")
