@@ -217,6 +217,41 @@ def test_everything_in_one_body():
     assert ev.n_pred_bodies == 6  # body_names of the result; clusters only without them
 
 
+def test_body_composition_names_the_true_parts_of_each_body():
+    gt = make_gt(rigid_head=True)
+    res = as_result(gt)
+    lab = res["voxel_labels"]
+    # The knee's voxels go to the hip's body: one predicted body, two true parts.
+    res["voxel_labels"] = np.where(lab == 4, 3, lab)
+    ev = evaluate(res, gt)
+    comp = {c.name: c for c in ev.bodies}
+    assert "l_knee_body" not in comp  # no voxels left
+    hip = comp["l_hip_body"]
+    true = gt.voxel_labels
+    n_hip, n_knee = int(np.sum(true == 3)), int(np.sum(true == 4))
+    assert hip.n_voxels == n_hip + n_knee
+    assert [n for n, _ in hip.parts] == sorted(["l_hip_body", "l_knee_body"],
+                                               key=lambda n: -(n_hip if n == "l_hip_body" else n_knee))
+    assert dict(hip.parts)["l_knee_body"] == pytest.approx(n_knee / (n_hip + n_knee))
+    assert hip.other == pytest.approx(0.0)
+    # Rigidly attached true bodies are one part; a pure body is all one part.
+    assert comp["spine_body"].parts == [("spine_body+head_body", pytest.approx(1.0))]
+    assert comp["head_body"].parts == [("spine_body+head_body", pytest.approx(1.0))]
+    text = format_evaluation(ev)
+    assert "l_hip_body" in text and "l_knee_body" in text and "true bodies in it" in text
+    # Small shares are summed as others.
+    gt = make_gt()
+    res = as_result(gt)
+    lab = res["voxel_labels"]
+    res["voxel_labels"] = np.where((np.arange(lab.size) % 50 == 1) & (lab >= 0), 0, lab)
+    pelvis = {c.name: c for c in evaluate(res, gt).bodies}["pelvis_body"]
+    # (about 2 % from each of the five other true parts)
+    assert [n for n, _ in pelvis.parts] == ["pelvis_body"]
+    assert pelvis.other == pytest.approx(1.0 - pelvis.parts[0][1]) and pelvis.other > 0.05
+    assert "others" in format_evaluation(evaluate(res, gt))
+    assert json.loads(json.dumps(evaluation_dict(ev)))["bodies"][0]["name"]
+
+
 def test_unassigned_voxels_never_count():
     gt = make_gt()
     res = as_result(gt)

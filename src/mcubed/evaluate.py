@@ -13,7 +13,9 @@ Figures
   both sides.
 * Segmentation: purity, coverage (inverse purity) and their F measure over all
   occupied voxels of all frames, after merging true bodies that never move
-  relative to each other (no method could tell them apart).
+  relative to each other (no method could tell them apart); and per predicted
+  body, the true bodies its voxels come from, which says why a joint was missed
+  (a body holding two true parts has no joint between them).
 * Bone lengths: coefficient of variation over frames (a rigid skeleton has 0).
 * Smoothness: mean joint acceleration against the ground truth's.
 """
@@ -33,6 +35,7 @@ from .errors import InputError
 from .groundtruth import GroundTruth
 
 __all__ = [
+    "BodyComposition",
     "Evaluation",
     "JointMatch",
     "KEY_JOINT_WORDS",
@@ -51,6 +54,9 @@ RIGID_ANGLE_DEG = 0.5
 RIGID_SHIFT_VOXELS = 0.25
 #: Voxels per chunk when building the label contingency table (bounds memory).
 _CHUNK = 1 << 22
+#: A predicted body's composition lists the true bodies holding at least this
+#: share of its voxels.
+COMPOSITION_SHARE = 0.05
 
 
 @dataclass
@@ -62,6 +68,21 @@ class JointMatch:
     error_voxels: float | None  # mean over frames of the distance, in voxels
     found: bool
     key: bool
+
+
+@dataclass
+class BodyComposition:
+    """Where one predicted body's voxels (all frames) truly belong.
+
+    ``parts`` pairs true body names (rigidly attached ones joined by ``+``) with
+    their share of the body's voxels, largest first, down to
+    `COMPOSITION_SHARE`; ``other`` is the share of the true bodies below it.
+    """
+
+    name: str
+    n_voxels: int
+    parts: list[tuple[str, float]]
+    other: float
 
 
 @dataclass
@@ -103,6 +124,7 @@ class Evaluation:
     n_true_bodies: int = 0
     n_gt_bodies: int = 0
     merged_bodies: list[list[str]] = field(default_factory=list)
+    bodies: list[BodyComposition] = field(default_factory=list)
     # bone lengths (coefficient of variation over frames, %)
     bone_cv_median_pct: float | None = None
     bone_cv_max_pct: float | None = None
@@ -328,7 +350,8 @@ def _rigid_groups(gt: GroundTruth) -> np.ndarray:
 
 
 def _segmentation(pred: np.ndarray, true: np.ndarray, n_true: int):
-    """Purity, coverage, F, voxel count, unassigned fraction and cluster count.
+    """Purity, coverage, F, voxel count, unassigned fraction, cluster count and
+    the contingency table [predicted body, true body] (None without voxels).
 
     ``pred`` and ``true`` are voxel labels (-1 = none); voxels without a true
     label are skipped, predicted -1 voxels count as wrong on both sides (they
@@ -354,13 +377,29 @@ def _segmentation(pred: np.ndarray, true: np.ndarray, n_true: int):
         n_unassigned += int(p.size - np.count_nonzero(assigned))
         table += np.bincount(p[assigned] * n_true + g[assigned], minlength=table.size)
     if n_total == 0:
-        return None, None, None, 0, None, 0
+        return None, None, None, 0, None, 0, None
     table = table.reshape(n_pred, n_true)
     purity = float(table.max(axis=1).sum()) / n_total
     coverage = float(table.max(axis=0).sum()) / n_total
     f = 2 * purity * coverage / (purity + coverage) if purity + coverage > 0 else 0.0
     n_clusters = int(np.count_nonzero(table.sum(axis=1)))
-    return purity, coverage, f, n_total, n_unassigned / n_total, n_clusters
+    return purity, coverage, f, n_total, n_unassigned / n_total, n_clusters, table
+
+
+def _compositions(table: np.ndarray, pred_names: list[str] | None,
+                  true_names: list[str]) -> list[BodyComposition]:
+    """Every predicted body that holds voxels, by its rows of the contingency table."""
+    out = []
+    for b in np.flatnonzero(table.sum(axis=1)):
+        row = table[b]
+        total = int(row.sum())
+        share = row / total
+        order = [int(g) for g in np.argsort(-row, kind="stable") if share[g] >= COMPOSITION_SHARE]
+        name = pred_names[b] if pred_names is not None and b < len(pred_names) else f"body {b}"
+        out.append(BodyComposition(name=str(name), n_voxels=total,
+                                   parts=[(true_names[g], float(share[g])) for g in order],
+                                   other=float(1.0 - share[order].sum())))
+    return out
 
 
 # --------------------------------------------------------------------------- evaluate
@@ -445,6 +484,7 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0) -> Evaluati
     ]
     purity = coverage = f = unassigned = None
     n_vox = 0
+    bodies: list[BodyComposition] = []
     n_pred_bodies = len(res.body_names) if res.body_names is not None else None
     segmentation_note = None
     if res.voxel_labels is not None and not _same_grid(res, gt):
@@ -471,9 +511,13 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0) -> Evaluati
         if true.size and true.max() >= groups.size:
             raise InputError(gt_source, f"voxel label {int(true.max())} but only {groups.size} bodies")
         true = np.where(true >= 0, groups[np.maximum(true, 0)] if groups.size else -1, -1)
-        purity, coverage, f, n_vox, unassigned, n_clusters = _segmentation(res.voxel_labels, true, max(n_true, 1))
+        purity, coverage, f, n_vox, unassigned, n_clusters, table = _segmentation(
+            res.voxel_labels, true, max(n_true, 1))
         if n_pred_bodies is None:
             n_pred_bodies = n_clusters
+        if table is not None:
+            true_names = ["+".join(gt.body_names[b] for b in np.flatnonzero(groups == g)) for g in range(n_true)]
+            bodies = _compositions(table, res.body_names, true_names)
 
     cv_med, cv_max = _bone_cv(res.joint_positions, res.joint_parents, voxel)
     gcv_med, gcv_max = _bone_cv(gt_pos, np.asarray(gt.joint_parents), voxel)
@@ -507,6 +551,7 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0) -> Evaluati
         n_true_bodies=n_true,
         n_gt_bodies=int(groups.size),
         merged_bodies=merged,
+        bodies=bodies,
         bone_cv_median_pct=cv_med,
         bone_cv_max_pct=cv_max,
         gt_bone_cv_median_pct=gcv_med,
@@ -605,6 +650,14 @@ def format_evaluation(ev: Evaluation) -> str:
             f" of {ev.n_voxels} voxels",
             bodies,
         ]
+    if ev.bodies:
+        width = max(14, *(len(c.name) for c in ev.bodies))
+        lines += ["", f"  {'body':<{width}}  {'voxels':>9}  true bodies in it (share of its voxels)"]
+        for c in ev.bodies:
+            parts = ", ".join(f"{n} {100 * s:.0f} %" for n, s in c.parts)
+            if c.other >= 0.005:
+                parts += f", others {100 * c.other:.0f} %"
+            lines.append(f"  {c.name:<{width}}  {c.n_voxels:>9}  {parts}")
     lines += [
         "",
         "Bone lengths (coefficient of variation over frames)",
