@@ -250,6 +250,11 @@ def test_body_composition_names_the_true_parts_of_each_body():
     assert pelvis.other == pytest.approx(1.0 - pelvis.parts[0][1]) and pelvis.other > 0.05
     assert "others" in format_evaluation(evaluate(res, gt))
     assert json.loads(json.dumps(evaluation_dict(ev)))["bodies"][0]["name"]
+    # Huge label values are renumbered for the table; names still follow the labels.
+    res["voxel_labels"] = np.where(lab >= 0, lab.astype(np.int64) * 10**9, -1)
+    res["body_names"] = np.array([f"p{i}" for i in range(6)])
+    names = [c.name for c in evaluate(res, gt).bodies]
+    assert names == ["p0"] + [f"body {i * 10**9}" for i in range(1, 6)]
 
 
 def test_unassigned_voxels_never_count():

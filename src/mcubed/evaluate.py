@@ -350,8 +350,9 @@ def _rigid_groups(gt: GroundTruth) -> np.ndarray:
 
 
 def _segmentation(pred: np.ndarray, true: np.ndarray, n_true: int):
-    """Purity, coverage, F, voxel count, unassigned fraction, cluster count and
-    the contingency table [predicted body, true body] (None without voxels).
+    """Purity, coverage, F, voxel count, unassigned fraction, cluster count, the
+    contingency table [predicted body, true body] and the predicted label of each
+    of its rows (both None without voxels).
 
     ``pred`` and ``true`` are voxel labels (-1 = none); voxels without a true
     label are skipped, predicted -1 voxels count as wrong on both sides (they
@@ -360,11 +361,15 @@ def _segmentation(pred: np.ndarray, true: np.ndarray, n_true: int):
     """
     pred = np.asarray(pred)
     top = int(pred.max()) if pred.size else -1
+    row_ids = None
     if top >= 1 << 20:  # sparse, huge label values: renumber compactly first
         uniq, inv = np.unique(pred, return_inverse=True)
         pred = np.where(uniq[inv] >= 0, inv - np.count_nonzero(uniq < 0), -1)
+        row_ids = uniq[uniq >= 0]
         top = int(pred.max())
     n_pred = max(top + 1, 1)
+    if row_ids is None:
+        row_ids = np.arange(n_pred)
     table = np.zeros(n_pred * n_true, dtype=np.int64)
     n_total = n_unassigned = 0
     for start in range(0, pred.size, _CHUNK):
@@ -377,24 +382,26 @@ def _segmentation(pred: np.ndarray, true: np.ndarray, n_true: int):
         n_unassigned += int(p.size - np.count_nonzero(assigned))
         table += np.bincount(p[assigned] * n_true + g[assigned], minlength=table.size)
     if n_total == 0:
-        return None, None, None, 0, None, 0, None
+        return None, None, None, 0, None, 0, None, None
     table = table.reshape(n_pred, n_true)
     purity = float(table.max(axis=1).sum()) / n_total
     coverage = float(table.max(axis=0).sum()) / n_total
     f = 2 * purity * coverage / (purity + coverage) if purity + coverage > 0 else 0.0
     n_clusters = int(np.count_nonzero(table.sum(axis=1)))
-    return purity, coverage, f, n_total, n_unassigned / n_total, n_clusters, table
+    return purity, coverage, f, n_total, n_unassigned / n_total, n_clusters, table, row_ids
 
 
-def _compositions(table: np.ndarray, pred_names: list[str] | None,
+def _compositions(table: np.ndarray, row_ids: np.ndarray, pred_names: list[str] | None,
                   true_names: list[str]) -> list[BodyComposition]:
-    """Every predicted body that holds voxels, by its rows of the contingency table."""
+    """Every predicted body that holds voxels, by its row of the contingency table
+    (``row_ids``: the predicted label of each row, which indexes ``pred_names``)."""
     out = []
-    for b in np.flatnonzero(table.sum(axis=1)):
-        row = table[b]
+    for r in np.flatnonzero(table.sum(axis=1)):
+        row = table[r]
         total = int(row.sum())
         share = row / total
         order = [int(g) for g in np.argsort(-row, kind="stable") if share[g] >= COMPOSITION_SHARE]
+        b = int(row_ids[r])
         name = pred_names[b] if pred_names is not None and b < len(pred_names) else f"body {b}"
         out.append(BodyComposition(name=str(name), n_voxels=total,
                                    parts=[(true_names[g], float(share[g])) for g in order],
@@ -477,11 +484,8 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0) -> Evaluati
     # ---- segmentation
     groups = _rigid_groups(gt)
     n_true = int(groups.max()) + 1 if groups.size else 0
-    merged = [
-        [gt.body_names[b] for b in np.flatnonzero(groups == g)]
-        for g in range(n_true)
-        if np.count_nonzero(groups == g) > 1
-    ]
+    members = [[gt.body_names[b] for b in np.flatnonzero(groups == g)] for g in range(n_true)]
+    merged = [m for m in members if len(m) > 1]
     purity = coverage = f = unassigned = None
     n_vox = 0
     bodies: list[BodyComposition] = []
@@ -511,13 +515,12 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0) -> Evaluati
         if true.size and true.max() >= groups.size:
             raise InputError(gt_source, f"voxel label {int(true.max())} but only {groups.size} bodies")
         true = np.where(true >= 0, groups[np.maximum(true, 0)] if groups.size else -1, -1)
-        purity, coverage, f, n_vox, unassigned, n_clusters, table = _segmentation(
+        purity, coverage, f, n_vox, unassigned, n_clusters, table, row_ids = _segmentation(
             res.voxel_labels, true, max(n_true, 1))
         if n_pred_bodies is None:
             n_pred_bodies = n_clusters
         if table is not None:
-            true_names = ["+".join(gt.body_names[b] for b in np.flatnonzero(groups == g)) for g in range(n_true)]
-            bodies = _compositions(table, res.body_names, true_names)
+            bodies = _compositions(table, row_ids, res.body_names, ["+".join(m) for m in members])
 
     cv_med, cv_max = _bone_cv(res.joint_positions, res.joint_parents, voxel)
     gcv_med, gcv_max = _bone_cv(gt_pos, np.asarray(gt.joint_parents), voxel)
