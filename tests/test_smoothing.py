@@ -12,18 +12,44 @@ def _signal(n=120):
     return np.stack([np.sin(2 * np.pi * t / 40), 0.5 * np.cos(2 * np.pi * t / 25), 0.02 * t], axis=1)
 
 
+def _acc(p):
+    return np.mean(np.linalg.norm(np.diff(p, 2, axis=0), axis=1))
+
+
 def test_noise_is_reduced_and_the_motion_kept():
     rng = np.random.default_rng(0)
     truth = _signal()
     noisy = truth + rng.normal(0, 0.05, truth.shape)
-    smooth, lam = whittaker_gcv(noisy)
-    assert lam > 0
     before = np.sqrt(np.mean((noisy - truth) ** 2))
+    # Plain GCV (gamma 1) on white noise.
+    smooth, lam = whittaker_gcv(noisy, gamma=1.0)
+    assert lam > 0
     after = np.sqrt(np.mean((smooth - truth) ** 2))
     assert after < 0.5 * before
     # Acceleration, what jitter inflates, comes back near the truth's.
-    acc = lambda p: np.mean(np.linalg.norm(np.diff(p, 2, axis=0), axis=1))
-    assert acc(smooth) < 1.5 * acc(truth) < acc(noisy)
+    assert _acc(smooth) < 1.5 * _acc(truth) < _acc(noisy)
+    # The default weighs the degrees of freedom more: a smoother fit, a little
+    # further from white-noise data.
+    default, lam_default = whittaker_gcv(noisy)
+    assert lam_default > lam
+    assert _acc(default) <= _acc(smooth)
+    assert np.sqrt(np.mean((default - truth) ** 2)) < 0.65 * before
+
+
+def test_noise_correlated_over_frames_is_taken_off_by_the_default():
+    # Registration errors are correlated from frame to frame (each ICP starts
+    # from the last pose): plain GCV takes part of them for motion.
+    from scipy.signal import lfilter
+
+    truth = _signal()
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        noise = lfilter([1.0], [1.0, -0.7], rng.normal(0, 0.03, truth.shape), axis=0)
+        noisy = truth + noise
+        plain, _ = whittaker_gcv(noisy, gamma=1.0)
+        default, _ = whittaker_gcv(noisy)
+        assert _acc(default) < 1.2 * _acc(truth) < _acc(plain)
+        assert np.sqrt(np.mean((default - truth) ** 2)) < 1.1 * np.sqrt(np.mean(noise**2))
 
 
 def test_a_linear_trend_passes_unchanged():

@@ -8,7 +8,15 @@ The seed's per-frame joints "may jump" for the same reason.
 Each body's rotation-matrix entries and translation are smoothed over time by
 the Whittaker smoother (penalised least squares on second differences), whose
 one parameter λ is chosen by generalised cross-validation (GCV) for every body
-and quantity on its own. With the discrete cosine transform the smoother is
+and quantity on its own. GCV takes too little off when the errors are correlated
+over time, and registration errors are (each frame's ICP starts from the last
+frame's pose): on the built-in human through the synthetic studio's visual hull,
+plain GCV leaves the joints accelerating 1.8 times as much as the true joints.
+The degrees of freedom in the GCV score are therefore counted ``GCV_GAMMA`` = 1.4
+times, the usual correction for GCV's undersmoothing (Kim & Gu, "Smoothing spline
+Gaussian regression", JRSS B 2004; the ``gamma`` of R's mgcv), which brings that
+to 1.3 (`benchmarks/bench_studio.py --subject human --frames 90`).
+With the discrete cosine transform the smoother is
 diagonal, so both the fit and the GCV score cost O(T log T) per λ (Garcia,
 "Robust smoothing of gridded data in one and higher dimensions with missing
 values", CSDA 2010). GCV needs no noise level, frame rate or window length: a
@@ -24,7 +32,7 @@ from scipy.optimize import minimize_scalar
 
 from .bodies import BodyMotion
 
-__all__ = ["smooth_motion", "whittaker_gcv"]
+__all__ = ["GCV_GAMMA", "smooth_motion", "whittaker_gcv"]
 
 #: Search range of log10 λ. Below 1e-3 the smoother returns its input; above
 #: 1e8 it returns the linear trend for any sequence of up to 10⁴ frames.
@@ -34,6 +42,8 @@ _LOG_LAMBDA = (-3.0, 8.0)
 #: beyond about 5 σ get no weight and those beyond about 3 σ less than half.
 _BIWEIGHT = 3.5
 _ROBUST_ROUNDS = 3
+#: Weight of the fit's degrees of freedom in the GCV score (1 is plain GCV).
+GCV_GAMMA = 1.4
 _IMPUTE_ROUNDS = 5
 
 
@@ -42,8 +52,10 @@ def _smoother(n: int):
     return (2.0 - 2.0 * np.cos(np.pi * np.arange(n) / n)) ** 2
 
 
-def _fit(y: np.ndarray, eig: np.ndarray, lam: float | None = None) -> tuple[np.ndarray, float]:
-    """Whittaker smooth of the columns of ``y`` with λ, or the GCV-best λ."""
+def _fit(y: np.ndarray, eig: np.ndarray, lam: float | None = None,
+         gamma: float = GCV_GAMMA) -> tuple[np.ndarray, float]:
+    """Whittaker smooth of the columns of ``y`` with λ, or the λ that minimises the
+    GCV score with the degrees of freedom weighted by ``gamma``."""
     n = y.shape[0]
     spectrum = dct(y, type=2, norm="ortho", axis=0)
     if lam is not None:
@@ -54,7 +66,8 @@ def _fit(y: np.ndarray, eig: np.ndarray, lam: float | None = None) -> tuple[np.n
     def gcv(log_lam: float) -> float:
         keep = 1.0 / (1.0 + 10.0**log_lam * eig)
         rss = float(np.sum((1.0 - keep) ** 2 * power))
-        return n * rss / (n - float(keep.sum())) ** 2
+        dof = n - gamma * float(keep.sum())
+        return n * rss / dof**2 if dof > 0 else np.inf
 
     best = minimize_scalar(gcv, bounds=_LOG_LAMBDA, method="bounded", options={"xatol": 1e-3})
     lam = 10.0 ** float(best.x)
@@ -62,7 +75,8 @@ def _fit(y: np.ndarray, eig: np.ndarray, lam: float | None = None) -> tuple[np.n
     return idct(keep[:, None] * spectrum, type=2, norm="ortho", axis=0), lam
 
 
-def whittaker_gcv(y: np.ndarray, robust: bool = True, pin_first: bool = False) -> tuple[np.ndarray, float]:
+def whittaker_gcv(y: np.ndarray, robust: bool = True, pin_first: bool = False,
+                  gamma: float = GCV_GAMMA) -> tuple[np.ndarray, float]:
     """Smooth the columns of ``y`` [T, K] with one GCV-chosen λ.
 
     The least-squares line of each column is taken out first and put back
@@ -86,6 +100,8 @@ def whittaker_gcv(y: np.ndarray, robust: bool = True, pin_first: bool = False) -
     y : ndarray [T, K]
     robust : bool
     pin_first : bool
+    gamma : float
+        Weight of the degrees of freedom in the GCV score (1: plain GCV).
 
     Returns
     -------
@@ -103,7 +119,7 @@ def whittaker_gcv(y: np.ndarray, robust: bool = True, pin_first: bool = False) -
     trend = design @ coef
     data = y - trend
     eig = _smoother(n)
-    fit, lam = _fit(data, eig)
+    fit, lam = _fit(data, eig, gamma=gamma)
     if robust:
         for _ in range(_ROBUST_ROUNDS):
             residual = np.linalg.norm(data - fit, axis=1)
