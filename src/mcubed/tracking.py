@@ -22,8 +22,9 @@ than ``fast_step`` times its thickness (twice the middle standard deviation of
 its template points): ICP's reach is about a body's thickness. The horse's
 legs move 2.8 to 8 times theirs; no body of the built-in subjects at 128³ moves
 more than 1.3 times its own, and they are left untouched, at no cost. On the
-horse at 128³ this brings the mesh error from 100.5 to 68.0 ‰ (one rigid motion
-of the whole mesh: 80.7 ‰; `benchmarks/bench_shared.py`).
+horse at 128³ it brought the mesh error from 100.5 to 68.0 ‰ when it was added
+(one rigid motion of the whole mesh: 80.7 ‰; `benchmarks/bench_shared.py` gives
+today's figure).
 """
 
 from __future__ import annotations
