@@ -167,3 +167,27 @@ def test_build_skeleton_of_a_three_block_chain():
     assert np.linalg.norm(sk.joints[2] - j12) < 0.1
     assert sk.joints[1] == pytest.approx(points[labels == 1].mean(axis=0))
     assert sk.joint_residuals[1] == 0.0 and np.all(sk.joint_residuals < 1e-6)
+
+
+def test_parents_touch_in_the_reference_frame():
+    """A body hangs from a neighbour it touches in the reference frame, even when
+    its voxels, labelled by wrong poses in the other frames, touch another body
+    far more (a mistracked leg lying against the wrong leg)."""
+    def block(lo, hi):
+        g = np.stack(np.meshgrid(*[np.arange(a, b) for a, b in zip(lo, hi)], indexing="ij"), -1)
+        return g.reshape(-1, 3)
+
+    # Torso 0, leg 1 below its one end, leg 2 below its other end.
+    parts = [block((0, 0, 8), (30, 8, 16)), block((0, 0, 0), (4, 4, 8)), block((26, 0, 0), (30, 4, 8))]
+    points = np.concatenate(parts)
+    labels = np.repeat([0, 1, 2], [len(p) for p in parts])
+    # Another frame where leg 2's voxels landed beside leg 1 (and off the torso).
+    moved = [parts[0], parts[1], block((4, 0, 0), (8, 4, 8))]
+    frame = np.concatenate(moved)
+    motion = BodyMotion(np.tile(np.eye(3), (T, 3, 1, 1)), np.zeros((T, 3, 3)))
+    sizes = np.bincount(labels)
+    frames = [points] + [frame] * 4
+    frame_labels = [labels] + [labels] * 4
+    sk = build_skeleton(motion, frames, frame_labels, points, labels, sizes)
+    assert sk.contact[2, 1] > sk.contact[2, 0]
+    assert sk.parents.tolist() == [-1, 0, 0]

@@ -5,7 +5,9 @@ Topology
     the number of touching voxel pairs summed over a set of frames; the tree is
     the maximum spanning tree of that contact graph grown from the root body
     (the largest one), so each body hangs from the neighbour it shares most
-    surface with, whatever order identification found them in.
+    surface with, whatever order identification found them in. Only pairs
+    that touch in the reference frame, whose labels are the identification's
+    own rather than a motion's, can be connected.
 
 Joint centres (``joints="motion"``, default)
     A joint is the one point that stays fixed in both adjacent bodies' frames.
@@ -323,6 +325,23 @@ def _solve_joint(motion: BodyMotion, parent: int, child: int, prior: np.ndarray,
     return j, float(np.sqrt(np.mean(r**2))), open_dirs
 
 
+def _reference_gated(contact: np.ndarray, reference_points: np.ndarray, reference_labels: np.ndarray,
+                     n: int) -> np.ndarray:
+    """The contact graph restricted to the pairs that touch in the reference
+    frame, for every body that touches anything there.
+
+    Only the reference frame's labels are the identification's own; in the
+    other frames voxels are labelled by the bodies' poses, and a body whose
+    poses went wrong (a galloping horse's front leg, lost for twenty frames)
+    "touches" whatever its misplaced voxels land beside, often more than its
+    true neighbour in all the frames together.
+    """
+    touch = contact_counts(reference_points, reference_labels, n) > 0
+    alone = ~touch.any(axis=1)
+    allowed = touch | alone[:, None] | alone[None, :]
+    return np.where(allowed, contact, 0)
+
+
 def build_skeleton(
     motion: BodyMotion,
     frame_points: list[np.ndarray],
@@ -354,7 +373,7 @@ def build_skeleton(
     for pts, lab in zip(frame_points, frame_labels):
         contact += contact_counts(pts, lab, n)
     root = int(np.argmax(sizes))
-    parents, order = spanning_tree(contact, root)
+    parents, order = spanning_tree(_reference_gated(contact, reference_points, reference_labels, n), root)
     pairs = [(int(parents[c]), c) for c in range(n) if parents[c] >= 0]
     centres = contact_centers(reference_points, reference_labels, pairs)
     regions = shared_regions(reference_points, reference_labels, motion, frames, pairs) if frames else {}
