@@ -30,6 +30,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from .articulation import ArticulationParameters, register_articulated
 from .bodies import BodyMotion, body_motion
 from .bridging import (
     FrameSubset,
@@ -84,7 +85,7 @@ from .skeleton import (
 )
 from .smoothing import smooth_motion
 from .surface import frame_voxels, occupancy_crop, occupied_voxels
-from .tracking import TrackingParameters, track_fast_bodies
+from .tracking import TrackingParameters, fast_bodies, track_fast_bodies
 from .volumes import Grid, VolumeSequence
 
 #: What runs the per-frame stages (`mcubed.parallel`).
@@ -105,6 +106,9 @@ class Parameters:
         The search for bodies identification missed (`mcubed.refinement`).
     tracking : TrackingParameters
         Fast bodies tracked down the skeleton (`mcubed.tracking`).
+    articulation : ArticulationParameters
+        Poses registered again with the joints held together
+        (`mcubed.articulation`; not with ``joints="paper"``).
     joints : str
         ``"motion"`` (default) or ``"paper"`` (see `mcubed.skeleton`).
     smoothing : bool
@@ -139,6 +143,7 @@ class Parameters:
     registration: RegistrationParameters = field(default_factory=RegistrationParameters)
     refine: RefineParameters = field(default_factory=RefineParameters)
     tracking: TrackingParameters = field(default_factory=TrackingParameters)
+    articulation: ArticulationParameters = field(default_factory=ArticulationParameters)
     joints: str = "motion"
     smoothing: bool = True
     iterative: bool = True
@@ -659,25 +664,40 @@ def _run(volumes: VolumeSequence, params: Parameters, show_progress: bool, engin
     sizes = np.bincount(ref_labels, minlength=n_bodies)
     contact_frames = [0] + probe[:: max(1, len(probe) // 8)]
 
-    def skeleton_of(motion: BodyMotion) -> Skeleton:
+    def skeleton_of(motion: BodyMotion, contact: np.ndarray | None = None) -> Skeleton:
+        labels = [] if contact is not None else list(
+            map_ordered(lambda t: label_frame(samples.points[t], reference, motion, t), contact_frames))
         return build_skeleton(
             motion,
             [samples.points[t] for t in contact_frames],
-            list(map_ordered(lambda t: label_frame(samples.points[t], reference, motion, t), contact_frames)),
+            labels,
             ref_occupied,
             ref_labels,
             sizes,
             frames=crops,
+            contact=contact,
         )
 
     skeleton = skeleton_of(motion)
     # Bodies too fast for frame-by-frame registration are tracked down the
     # skeleton, and the joints solved again from their new motion.
+    fast = fast_bodies(templates, motion, params.tracking)
     tracked = track_fast_bodies(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg,
                                 params.tracking)
     if tracked is not motion:
         motion = tracked
         skeleton = skeleton_of(motion)
+    # Thin limbs' poses, registered body by body, disagree at their joints:
+    # registered again with the joints held together, and the joints solved
+    # again from those poses (`mcubed.articulation`). The fast bodies keep the
+    # poses the tracking gave them, anchored already.
+    if params.joints != "paper":
+        articulated = register_articulated(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg,
+                                           params.articulation, engine=engine, show=show_progress, keep=fast)
+        if articulated is not motion:
+            # The same bodies touch: only the joints are solved again.
+            motion = articulated
+            skeleton = skeleton_of(motion, contact=skeleton.contact)
     # Renumber bodies in tree order: root first, parents before children.
     order = np.array(skeleton.order)
     rank = np.empty(n_bodies, dtype=np.intp)

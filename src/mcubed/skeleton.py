@@ -350,6 +350,7 @@ def build_skeleton(
     reference_labels: np.ndarray,
     sizes: np.ndarray,
     frames: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+    contact: np.ndarray | None = None,
 ) -> Skeleton:
     """Topology and reference-frame joints of the identified bodies.
 
@@ -367,11 +368,15 @@ def build_skeleton(
         ``t -> (lo, occupancy crop)`` of a few frames. Where given, a hinge's
         position along its axis comes from the parts that only one of the two
         bodies' motions explains (`hinge_position`) instead of the contact.
+    contact : ndarray [B, B], optional
+        The contact graph, if already counted (``frame_points`` and
+        ``frame_labels`` are then not used).
     """
     n = len(sizes)
-    contact = np.zeros((n, n), dtype=np.int64)
-    for pts, lab in zip(frame_points, frame_labels):
-        contact += contact_counts(pts, lab, n)
+    if contact is None:
+        contact = np.zeros((n, n), dtype=np.int64)
+        for pts, lab in zip(frame_points, frame_labels):
+            contact += contact_counts(pts, lab, n)
     root = int(np.argmax(sizes))
     parents, order = spanning_tree(_reference_gated(contact, reference_points, reference_labels, n), root)
     pairs = [(int(parents[c]), c) for c in range(n) if parents[c] >= 0]
