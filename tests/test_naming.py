@@ -88,6 +88,26 @@ def test_quadruped_legs_front_back_head_and_tail():
                      "backLeftLeg1", "backRightLeg1"]
 
 
+def test_a_leg_whose_joint_was_solved_wrong_is_still_a_leg():
+    """A galloping leg lost by the tracking gets its joint from wrong poses (here
+    half-way down the leg and beside it): it still hangs down from where it
+    touches the torso, to the ground."""
+    boxes = [
+        ((0, 20, -5), (40, 30, 5)),     # 0 torso
+        ((41, 26, -3), (50, 34, 3)),    # 1 head
+        ((32, 0, -5), (36, 19, -3)),    # 2 front left leg
+        ((32, 0, 3), (36, 19, 5)),      # 3 front right leg
+        ((3, 0, -5), (7, 19, -3)),      # 4 back left leg
+        ((3, 0, 3), (7, 19, 5)),        # 5 back right leg
+    ]
+    pts, labs = _subject(boxes)
+    parents = np.array([-1, 0, 0, 0, 0, 0])
+    joints = np.array([[20, 25, 0], [41, 28, 0], [34, 20, -4], [30, 8, 10],
+                       [5, 20, -4], [5, 20, 4]], float)
+    names = body_names(parents, joints, pts, labs, up=1, travel=np.array([20.0, 0, 0]))
+    assert names[3] == "frontRightLeg1"
+
+
 def test_branches_get_letters_and_names_are_unique():
     """An upright machine: base, one column, and a gripper with two fingers."""
     boxes = [((-5, -5, 0), (5, 5, 4)), ((-1, -1, 5), (1, 1, 30)), ((-3, -1, 31), (3, 1, 33)),

@@ -12,8 +12,8 @@ The rule, from the skeleton's geometry in the reference frame (frame 0):
     horizontal), or of several, the one nearest the root's vertical axis if its
     first body's centroid lies within one standard deviation of the root's
     widest horizontal spread from it; at most one;
-  - ``Leg`` — reaching down from its joint to the ground (within a tenth of
-    the subject's extent of its lowest voxel);
+  - ``Leg`` — reaching down from where it touches the root to the ground
+    (within a tenth of the subject's extent of its lowest voxel);
   - otherwise by its horizontal direction: ``Arm`` when it leaves sideways (more
     left or right than forward or backward), ``neck`` forwards, ``tail``
     backwards.
@@ -41,6 +41,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from .skeleton import contact_centers
 
 __all__ = ["BodyAxes", "body_axes", "body_names"]
 
@@ -185,7 +187,10 @@ def body_names(parents: np.ndarray, joints: np.ndarray, points: np.ndarray, labe
         start = points[first].mean(axis=0) if first.any() else joints[c]
         d = _unit(start - c0)
         du, df, dl = float(d @ axes.up), float(d @ axes.forward), float(d @ axes.left)
-        down = float((points[mine].mean(axis=0) - joints[c]) @ axes.up) < 0 if mine.any() else False
+        # Down from where it touches the root, not from its joint: a joint
+        # solved from a mistracked limb's motion can lie anywhere.
+        attach = contact_centers(points, labels, [(0, c)]).get((0, c), joints[c]) if first.any() else joints[c]
+        down = float((points[mine].mean(axis=0) - attach) @ axes.up) < 0 if mine.any() else False
         grounded = mine.any() and float((points[mine] @ axes.up).min()) - bottom < 0.1 * extent
         sideways = "Arm" if abs(dl) >= abs(df) else "neck" if df > 0 else "tail"
         kind = "Leg" if grounded and down else "up" if du > _UPWARDS else sideways
