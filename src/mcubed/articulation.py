@@ -45,7 +45,8 @@ class ArticulationParameters:
         Weight of a body's joint, as a fraction of its kept surface points (1:
         the joint counts as much as the whole surface).
     iterations : int
-        ICP iterations per body and frame.
+        ICP iterations per body and frame (from poses already close: a third
+        changed the human's joints by at most 0.02 voxels).
     min_gap : float
         A body whose joint, carried by its own pose, lies within this many
         voxels of where its parent's pose carries it keeps its pose in that
@@ -54,7 +55,7 @@ class ArticulationParameters:
 
     enabled: bool = True
     anchor_weight: float = 1.0
-    iterations: int = 3
+    iterations: int = 2
     min_gap: float = 1.0
 
 
