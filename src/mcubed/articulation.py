@@ -14,7 +14,9 @@ leaves, each body with its joint anchored where its parent's new pose carries
 it (point-to-plane ICP plus a point-to-point term for the joint, as in
 `mcubed.tracking`), starting from its own pose. The anchor takes away the
 motions the surface leaves free near the joint without overruling the
-surface elsewhere; the joints are then solved again from these poses.
+surface elsewhere; the joints are then solved again from these poses. Bodies
+whose poses already agree with their parent's at the joint, to a voxel, keep
+them (on solid volumes of the built-in subjects, most bodies).
 """
 
 from __future__ import annotations
@@ -48,9 +50,14 @@ class ArticulationParameters:
         ICP iterations per body and frame (from poses already close: a third
         changed the human's joints by at most 0.02 voxels).
     min_gap : float
-        A body whose joint, carried by its own pose, lies within this many
-        voxels of where its parent's pose carries it keeps its pose in that
-        frame: the two already agree to the voxels' precision.
+        A body whose joint, carried by its own poses, lies within this many
+        voxels of where its parent's poses carry it (median over the frames)
+        keeps its poses, unless a body above it is registered again: the two
+        already agree to the voxels' precision. The choice is made for the
+        whole sequence, since poses registered again in some frames and not in
+        others would jitter (on the human through the studio's hull, choosing
+        frame by frame made the joints accelerate 1.48 times as much as the
+        truth; for the whole sequence, 1.30).
     """
 
     enabled: bool = True
@@ -68,6 +75,24 @@ def tree_levels(parents: np.ndarray) -> list[np.ndarray]:
     return [np.flatnonzero(depth == d) for d in range(1, int(depth.max(initial=0)) + 1)]
 
 
+def _apart(motion: BodyMotion, parents: np.ndarray, joints: np.ndarray, reference: int,
+           min_gap: float) -> np.ndarray:
+    """Bodies whose joint, carried by their own poses, lies more than ``min_gap``
+    voxels from where their parent's poses carry it (median over the frames),
+    and every body below one of them."""
+    child = np.flatnonzero(parents >= 0)
+    own = np.einsum("tbij,bj->tbi", motion.rotations[:, child], joints[child]) + motion.translations[:, child]
+    par = np.einsum("tbij,bj->tbi", motion.rotations[:, parents[child]], joints[child]) + motion.translations[
+        :, parents[child]]
+    gap = np.linalg.norm(own - par, axis=2)
+    frames = np.arange(motion.n_frames) != reference
+    apart = np.zeros(len(parents), bool)
+    apart[child] = np.median(gap[frames], axis=0) > min_gap
+    for ids in tree_levels(parents):
+        apart[ids] |= apart[parents[ids]]
+    return apart
+
+
 def articulate_frame(t: int, templates: Templates, surfaces: FrameSurfaces, rotations: np.ndarray,
                      translations: np.ndarray, parents: np.ndarray, joints: np.ndarray,
                      params: ArticulationParameters, icp: RegistrationParameters) -> tuple[np.ndarray, np.ndarray]:
@@ -83,11 +108,6 @@ def articulate_frame(t: int, templates: Templates, surfaces: FrameSurfaces, rota
     for ids in tree_levels(parents):
         # Against the parent's pose as it is now (registered again or not).
         target = np.einsum("bij,bj->bi", rot[parents[ids]], joints[ids]) + trans[parents[ids]]
-        own = np.einsum("bij,bj->bi", rot[ids], joints[ids]) + trans[ids]
-        apart = np.linalg.norm(own - target, axis=1) > params.min_gap
-        ids, target = ids[apart], target[apart]
-        if not ids.size:
-            continue
         r, tr, _ = register_frame(templates.take(ids), tree, rot[ids], trans[ids], icp,
                                   anchors=(joints[ids], target), anchor_weight=params.anchor_weight)
         rot[ids], trans[ids] = r, tr
@@ -125,6 +145,8 @@ def register_articulated(templates: Templates, surfaces: FrameSurfaces, motion: 
     """
     if keep is not None:
         parents = np.where(keep, -1, parents)  # a kept body is treated like a root: not registered
+    if params.min_gap > 0:
+        parents = np.where(_apart(motion, parents, joints, reference, params.min_gap), parents, -1)
     if not params.enabled or not (parents >= 0).any():
         return motion
     engine = engine or Threads()
