@@ -33,6 +33,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .articulation import tree_levels
 from .bodies import BodyMotion
 from .registration import (
     FrameSurfaces,
@@ -92,7 +93,7 @@ def fast_bodies(templates: Templates, motion: BodyMotion, params: TrackingParame
 
 
 def _best_start(templates: Templates, tree, starts: list[np.ndarray], joints: np.ndarray, targets: np.ndarray,
-                icp: RegistrationParameters, params: "TrackingParameters", tol: float):
+                icp: RegistrationParameters, params: TrackingParameters, tol: float):
     """Anchored ICP from each start rotation; per body, the result that leaves the
     fewest template points off the surface (rotations, translations, scores)."""
     best_r = best_t = best = None
@@ -136,12 +137,10 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
         return motion
     rot = motion.rotations.copy()
     trans = motion.translations.copy()
-    depth = np.zeros(len(parents), int)
-    for _ in range(len(parents)):  # depth by relaxation (the tree is small)
-        depth = np.where(parents >= 0, depth[np.maximum(parents, 0)] + 1, 0)
     turns = [rodrigues(np.radians(params.turn) * sign * np.eye(3)[axis])
              for axis in range(3) for sign in (1.0, -1.0)]
     icp = replace(reg, iterations=params.iterations)
+    levels = tree_levels(parents)
     t_count = rot.shape[0]
     order = [t for t in range(reference + 1, t_count)] + [t for t in range(reference - 1, -1, -1)]
     for t in order:
@@ -150,8 +149,8 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
         tree = surfaces.tree(t)
         if len(surfaces.points[t]) == 0:
             continue
-        for level in range(1, depth.max() + 1):
-            ids = np.flatnonzero(fast & (depth == level))
+        for level in levels:
+            ids = level[fast[level]]
             if not ids.size:
                 continue
             sub = templates.take(ids)
