@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mcubed.registration import FrameSurfaces, Templates
 from mcubed.surface import frame_voxels
 
 
@@ -103,3 +104,15 @@ def purity(pred: np.ndarray, true: np.ndarray) -> float:
     for g in np.unique(pred):
         good += np.bincount(true[pred == g]).max()
     return good / len(pred)
+
+
+def pivot_scene_surfaces(volumes: list[np.ndarray], pivot_x: float):
+    """Templates (body 0 below ``pivot_x`` in x, body 1 from it on) and every
+    frame's surface voxels, for scenes of a fixed block and a limb turning about
+    a pivot (tests of `mcubed.tracking` and `mcubed.articulation`)."""
+    fv0 = frame_voxels(volumes[0])
+    surf = fv0.occupied[fv0.surface].astype(float)
+    labels = (surf[:, 0] >= pivot_x - 0.5).astype(int)
+    templates = Templates.from_labels(surf, fv0.surface_normals(), labels, 2, 400)
+    surfaces = FrameSurfaces([fv.occupied[fv.surface].astype(float) for fv in map(frame_voxels, volumes)])
+    return templates, surfaces

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from analytic import pivot_scene_surfaces
 
 from mcubed.articulation import (
     ArticulationParameters,
@@ -11,8 +12,7 @@ from mcubed.articulation import (
 )
 from mcubed.bodies import BodyMotion
 from mcubed.parallel import Threads
-from mcubed.registration import FrameSurfaces, RegistrationParameters, Templates
-from mcubed.surface import frame_voxels
+from mcubed.registration import RegistrationParameters
 
 SHAPE = (80, 80, 40)
 PIVOT = np.array([40.0, 40.0, 20.0])
@@ -37,12 +37,7 @@ def _scene(angle_deg: float) -> np.ndarray:
 
 
 def _setup():
-    volumes = [_scene(a) for a in ANGLES]
-    fv0 = frame_voxels(volumes[0])
-    surf = fv0.occupied[fv0.surface].astype(float)
-    labels = (surf[:, 0] >= PIVOT[0] - 0.5).astype(int)  # block 0, rod 1
-    templates = Templates.from_labels(surf, fv0.surface_normals(), labels, 2, 400)
-    surfaces = FrameSurfaces([fv.occupied[fv.surface].astype(float) for fv in map(frame_voxels, volumes)])
+    templates, surfaces = pivot_scene_surfaces([_scene(a) for a in ANGLES], PIVOT[0])  # block 0, rod 1
     truth = np.array([_turn(a) for a in ANGLES])
     return templates, surfaces, truth
 

@@ -140,13 +140,15 @@ def test_forward_joint_positions_match_both_bodies_for_consistent_motion():
     assert pos[:, 1] == pytest.approx(by_child)
 
 
+def _block(lo, hi) -> np.ndarray:
+    """Integer voxel coordinates of the box [lo, hi) [N, 3]."""
+    g = np.stack(np.meshgrid(*[np.arange(a, b) for a, b in zip(lo, hi)], indexing="ij"), -1)
+    return g.reshape(-1, 3)
+
+
 def test_build_skeleton_of_a_three_block_chain():
     """Blocks 0–1–2 in a row (1 is the largest), ball joints between them."""
-    def block(lo, hi):
-        g = np.stack(np.meshgrid(*[np.arange(a, b) for a, b in zip(lo, hi)], indexing="ij"), -1)
-        return g.reshape(-1, 3)
-
-    parts = [block((0, 0, 0), (10, 8, 8)), block((10, 0, 0), (26, 8, 8)), block((26, 0, 0), (34, 8, 8))]
+    parts = [_block((0, 0, 0), (10, 8, 8)), _block((10, 0, 0), (26, 8, 8)), _block((26, 0, 0), (34, 8, 8))]
     points = np.concatenate(parts)
     labels = np.repeat([0, 1, 2], [len(p) for p in parts])
     j01, j12 = np.array([9.5, 3.5, 3.5]), np.array([25.5, 3.5, 3.5])
@@ -173,16 +175,12 @@ def test_parents_touch_in_the_reference_frame():
     """A body hangs from a neighbour it touches in the reference frame, even when
     its voxels, labelled by wrong poses in the other frames, touch another body
     far more (a mistracked leg lying against the wrong leg)."""
-    def block(lo, hi):
-        g = np.stack(np.meshgrid(*[np.arange(a, b) for a, b in zip(lo, hi)], indexing="ij"), -1)
-        return g.reshape(-1, 3)
-
     # Torso 0, leg 1 below its one end, leg 2 below its other end.
-    parts = [block((0, 0, 8), (30, 8, 16)), block((0, 0, 0), (4, 4, 8)), block((26, 0, 0), (30, 4, 8))]
+    parts = [_block((0, 0, 8), (30, 8, 16)), _block((0, 0, 0), (4, 4, 8)), _block((26, 0, 0), (30, 4, 8))]
     points = np.concatenate(parts)
     labels = np.repeat([0, 1, 2], [len(p) for p in parts])
     # Another frame where leg 2's voxels landed beside leg 1 (and off the torso).
-    moved = [parts[0], parts[1], block((4, 0, 0), (8, 4, 8))]
+    moved = [parts[0], parts[1], _block((4, 0, 0), (8, 4, 8))]
     frame = np.concatenate(moved)
     motion = BodyMotion(np.tile(np.eye(3), (T, 3, 1, 1)), np.zeros((T, 3, 3)))
     sizes = np.bincount(labels)

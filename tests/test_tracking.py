@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
-from analytic import rotation_angle_deg
+from analytic import pivot_scene_surfaces, rotation_angle_deg
 
 from mcubed.bodies import BodyMotion
 from mcubed.registration import FrameSurfaces, RegistrationParameters, Templates
-from mcubed.surface import frame_voxels
 from mcubed.tracking import TrackingParameters, fast_bodies, track_fast_bodies
 
 SHAPE = (80, 80, 40)
@@ -31,12 +30,7 @@ def test_a_paddle_swinging_faster_than_registration_follows_is_tracked():
     # Out and back, 35° a frame: its centre moves over twice its thickness.
     angles = [0.0, 35.0, 70.0, 105.0, 70.0, 35.0, 0.0, -35.0]
     frames = len(angles)
-    volumes = [_scene(a) for a in angles]
-    fv0 = frame_voxels(volumes[0])
-    surf = fv0.occupied[fv0.surface].astype(float)
-    labels = (surf[:, 0] >= PIVOT[0] - 0.5).astype(int)  # block 0, paddle 1
-    templates = Templates.from_labels(surf, fv0.surface_normals(), labels, 2, 400)
-    surfaces = FrameSurfaces([fv.occupied[fv.surface].astype(float) for fv in map(frame_voxels, volumes)])
+    templates, surfaces = pivot_scene_surfaces([_scene(a) for a in angles], PIVOT[0])  # block 0, paddle 1
     truth = np.array([[[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]]
                       for a in np.radians(angles)])
     # Registration one frame behind: every pose is the previous frame's.
