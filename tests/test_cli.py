@@ -291,7 +291,7 @@ def test_run_options_reach_the_parameters():
         "--min-error-voxels", "0.5", "--max-levels", "5", "--min-points", "20", "--surface-fit",
         "--matching", "paper", "--match-iterations", "2", "--grouping", "seed", "--curve", "paper",
         "--noise-factor", "4", "--t-sp", "1.5", "--no-iterative", "--max-depth", "2",
-        "--no-refine", "--no-tracking", "--joints", "paper"])
+        "--no-refine", "--no-tracking", "--no-articulation", "--joints", "paper"])
     p = parameters_from_args(args)
     assert (p.fit.split_fraction, p.fit.merge_fraction, p.fit.min_error_voxels) == (0.03, 0.04, 0.5)
     assert (p.fit.max_levels, p.fit.min_points, p.fit.solid) == (5, 20, False)
@@ -299,7 +299,7 @@ def test_run_options_reach_the_parameters():
     assert (p.identify.grouping, p.identify.curve) == ("seed", "paper")
     assert (p.identify.noise_factor, p.identify.t_sp) == (4.0, 1.5)
     assert (p.iterative, p.max_depth, p.refine.enabled, p.joints) == (False, 2, False, "paper")
-    assert not p.tracking.enabled
+    assert not p.tracking.enabled and not p.articulation.enabled
     if hasattr(p, "workers"):
         args = build_parser().parse_args(["run", "x", "--out", "o", "--workers", "1"])
         assert parameters_from_args(args).workers == 1

@@ -141,6 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
     skel.add_argument("--no-tracking", action="store_true",
                       help="do not track bodies that move over twice their thickness per frame "
                            "down the skeleton (mcubed.tracking)")
+    skel.add_argument("--no-articulation", action="store_true",
+                      help="keep every body's own registered poses instead of registering them again "
+                           "with the joints held together (mcubed.articulation)")
     skel.add_argument("--no-smoothing", action="store_true",
                       help="keep every frame's registered body poses as they are (default: "
                            "smooth them over time, the strength chosen by cross-validation)")

@@ -154,6 +154,8 @@ def parameters_from_args(args: argparse.Namespace):
         top["refine"] = replace(p.refine, enabled=False)
     if args.no_tracking:
         top["tracking"] = replace(p.tracking, enabled=False)
+    if args.no_articulation:
+        top["articulation"] = replace(p.articulation, enabled=False)
     if args.no_smoothing:
         top["smoothing"] = False
     # noise (robustness branch)
