@@ -94,18 +94,19 @@ def _apart(motion: BodyMotion, parents: np.ndarray, joints: np.ndarray, referenc
 
 
 def articulate_frame(t: int, templates: Templates, surfaces: FrameSurfaces, rotations: np.ndarray,
-                     translations: np.ndarray, parents: np.ndarray, joints: np.ndarray,
-                     params: ArticulationParameters, icp: RegistrationParameters) -> tuple[np.ndarray, np.ndarray]:
+                     translations: np.ndarray, parents: np.ndarray, levels: list[np.ndarray],
+                     joints: np.ndarray, params: ArticulationParameters,
+                     icp: RegistrationParameters) -> tuple[np.ndarray, np.ndarray]:
     """Frame ``t``'s poses [B, 3, 3], [B, 3], registered root to leaves with each
     body's joint anchored to its parent's (the root's pose is kept); the task of
     `register_articulated`, one frame of ``rotations`` [T, B, 3, 3] and
-    ``translations`` [T, B, 3]."""
+    ``translations`` [T, B, 3]. ``levels`` is ``tree_levels(parents)``."""
     rot = rotations[t].copy()
     trans = translations[t].copy()
     if len(surfaces.points[t]) == 0:
         return rot, trans
     tree = surfaces.tree(t)
-    for ids in tree_levels(parents):
+    for ids in levels:
         # Against the parent's pose as it is now (registered again or not).
         target = np.einsum("bij,bj->bi", rot[parents[ids]], joints[ids]) + trans[parents[ids]]
         r, tr, _ = register_frame(templates.take(ids), tree, rot[ids], trans[ids], icp,
@@ -143,11 +144,13 @@ def register_articulated(templates: Templates, surfaces: FrameSurfaces, motion: 
     BodyMotion
         The same object when disabled or when no body is to be registered.
     """
+    if not params.enabled:
+        return motion
     if keep is not None:
         parents = np.where(keep, -1, parents)  # a kept body is treated like a root: not registered
     if params.min_gap > 0:
         parents = np.where(_apart(motion, parents, joints, reference, params.min_gap), parents, -1)
-    if not params.enabled or not (parents >= 0).any():
+    if not (parents >= 0).any():
         return motion
     engine = engine or Threads()
     icp = replace(reg, iterations=params.iterations)
@@ -156,7 +159,7 @@ def register_articulated(templates: Templates, surfaces: FrameSurfaces, motion: 
     frames = [t for t in range(motion.n_frames) if t != reference]
     done = engine.map(articulate_frame, frames, templates=templates, surfaces=surfaces,
                       rotations=motion.rotations, translations=motion.translations, parents=parents,
-                      joints=joints, params=params, icp=icp)
+                      levels=tree_levels(parents), joints=joints, params=params, icp=icp)
     for t, (r, tr) in zip(frames, progress(done, "articulation", show, len(frames))):
         rot[t], trans[t] = r, tr
     return BodyMotion(rot, trans)

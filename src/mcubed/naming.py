@@ -179,6 +179,8 @@ def body_names(parents: np.ndarray, joints: np.ndarray, points: np.ndarray, labe
     half_width = float(max(np.std(spread @ axes.forward), np.std(spread @ axes.left)))
     chains = []  # [child of the root, kind, side, forward, horizontal offset] per chain
     bottom = float((points[known] @ axes.up).min()) if known.any() else 0.0
+    # Where each chain touches the root (one pass over the voxels for all).
+    touching = contact_centers(points, labels, [(0, c) for c in children.get(0, [])]) if known.any() else {}
     for c in children.get(0, []):
         first = labels == c
         mine = np.isin(labels, _subtree(children, c))
@@ -189,7 +191,7 @@ def body_names(parents: np.ndarray, joints: np.ndarray, points: np.ndarray, labe
         du, df, dl = float(d @ axes.up), float(d @ axes.forward), float(d @ axes.left)
         # Down from where it touches the root, not from its joint: a joint
         # solved from a mistracked limb's motion can lie anywhere.
-        attach = contact_centers(points, labels, [(0, c)]).get((0, c), joints[c]) if first.any() else joints[c]
+        attach = touching.get((0, c), joints[c])
         down = float((points[mine].mean(axis=0) - attach) @ axes.up) < 0 if mine.any() else False
         grounded = mine.any() and float((points[mine] @ axes.up).min()) - bottom < 0.1 * extent
         sideways = "Arm" if abs(dl) >= abs(df) else "neck" if df > 0 else "tail"
