@@ -25,7 +25,6 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from .bodies import BodyMotion
-from .parallel import map_ordered
 from .registration import (
     FrameSurfaces,
     RegistrationParameters,
@@ -93,7 +92,7 @@ def inconsistency(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,
         return surfaces.tree(t).query(moved, k=1)[0]
 
     # Frames are independent: threads (the KD-tree releases the GIL).
-    d = np.stack(list(map_ordered(one, probe)))
+    d = np.stack(list(map(one, probe)))
     return np.quantile(d, quantile, axis=0)
 
 
@@ -341,7 +340,7 @@ def _one_body(points, normals, labels, small, large, motion, surfaces, probe, re
                                   motion.translations[t, large][None], shared_reg)
         return tree.query(points[both] @ r[0].T + tr[0], k=1)[0]
 
-    joint = np.stack(list(map_ordered(shared, probe)))
+    joint = np.stack(list(map(shared, probe)))
     u_joint = np.quantile(joint, params.quantile, axis=0) > tol
     u_own = own_u[both] > tol
     n_s = sel_s.size
