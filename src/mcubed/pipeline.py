@@ -647,10 +647,10 @@ def _run(volumes: VolumeSequence, params: Parameters, show_progress: bool, engin
     probe = [int(t) for t in probe if t != 0]
     # Reading (and cleaning) the probe frames is independent work: threads.
     crops = dict(zip(probe, map_ordered(lambda t: occupancy_crop(volumes.frame(t)), probe)))
-    ref_labels, motion = refine_bodies(ref_occupied, ref_voxels.surface, normals0, ref_labels, motion,
-                                       surfaces, crops, reg, params.refine)
+    ref_labels, motion, known = refine_bodies(ref_occupied, ref_voxels.surface, normals0, ref_labels, motion,
+                                              surfaces, crops, reg, params.refine)
     ref_labels, motion, mapping = merge_and_prune(ref_occupied, ref_voxels.surface, normals0, ref_labels,
-                                                  motion, surfaces, probe, reg, params.refine)
+                                                  motion, surfaces, probe, reg, params.refine, known=known)
     n_bodies = motion.rotations.shape[1]
     body_of_path = mapping[np.minimum(body_of_path, len(mapping) - 1)]
     reference = ReferenceLabels.from_points(ref_occupied, ref_labels, n_bodies)

@@ -150,7 +150,7 @@ def find_missed_bodies(
     probe: list[int],
     reg: RegistrationParameters,
     params: RefineParameters,
-) -> tuple[np.ndarray, BodyMotion, int]:
+) -> tuple[np.ndarray, BodyMotion, int, np.ndarray]:
     """One search for the bodies identification missed (see module notes).
 
     Parameters
@@ -175,11 +175,15 @@ def find_missed_bodies(
         With the new bodies' poses appended.
     added : int
         Number of new bodies.
+    inconsistency : ndarray [S]
+        Of every surface voxel under the given labels and motion (before any
+        change), as `inconsistency` gives it.
     """
     labels = labels.copy()
     added = 0
     min_size = max(12, int(params.min_part * len(surface_points)))
     u = inconsistency(surface_points, labels, motion, surfaces, probe, params.quantile)
+    start_u = u
     tol = max(params.noise_factor * float(np.median(u)), params.min_voxels)
     near = cKDTree(surface_points)
     for comp in _components(surface_points, u > tol):
@@ -219,7 +223,7 @@ def find_missed_bodies(
             continue
         labels, motion = trial, with_part(None)
         added += 1
-    return labels, motion, added
+    return labels, motion, added, start_u
 
 
 def refine_bodies(
@@ -232,7 +236,7 @@ def refine_bodies(
     crops: dict[int, tuple[np.ndarray, np.ndarray]],
     reg: RegistrationParameters,
     params: RefineParameters,
-) -> tuple[np.ndarray, BodyMotion]:
+) -> tuple[np.ndarray, BodyMotion, np.ndarray | None]:
     """Correct the reference labels with the bodies' motion and add missed bodies.
 
     Alternates, for at most ``params.max_rounds`` rounds: relabelling the
@@ -259,6 +263,9 @@ def refine_bodies(
     -------
     labels : ndarray [M]
     motion : BodyMotion
+    inconsistency : ndarray [S] or None
+        Of the surface voxels under the returned labels and motion, when the
+        last search computed it (for `merge_and_prune`, which starts from it).
     """
     from .labelling import nearest_labels, refine_reference_labels
     from .registration import register_sequence
@@ -269,19 +276,21 @@ def refine_bodies(
     n_bodies = motion.rotations.shape[1]
     labels = refine_reference_labels(occupied, labels, motion, crops, n_bodies)
     if not params.enabled:
-        return labels, motion
+        return labels, motion, None
     for _ in range(params.max_rounds):
-        surf_labels, motion, added = find_missed_bodies(
+        surf_labels, motion, added, u = find_missed_bodies(
             surf_points, normals, labels[surface], motion, surfaces, probe, reg, params)
         if not added:
-            break
+            # Nothing changed since the search measured the voxels (its
+            # hand-overs between neighbours are only kept with a new body).
+            return labels, motion, u
         n_bodies += added
         # The interior follows the nearest surface voxel, then the motion test.
         labels = nearest_labels(points, surf_points, surf_labels)
         tpl = Templates.from_labels(surf_points, normals, labels[surface], n_bodies, reg.max_template_points)
         motion, _ = register_sequence(tpl, surfaces, motion, reg, iterations=reg.refine_iterations)
         labels = refine_reference_labels(occupied, labels, motion, crops, n_bodies)
-    return labels, motion
+    return labels, motion, None
 
 
 def _one_body(points, normals, labels, small, large, motion, surfaces, probe, reg, params, tol,
@@ -359,6 +368,7 @@ def merge_and_prune(
     probe: list[int],
     reg: RegistrationParameters,
     params: RefineParameters,
+    known: np.ndarray | None = None,
 ) -> tuple[np.ndarray, BodyMotion, np.ndarray]:
     """Join neighbouring bodies that move as one, and drop bodies too small to be
     parts, so that every body left moves against each of its neighbours.
@@ -386,6 +396,9 @@ def merge_and_prune(
         Frames to test in.
     reg : RegistrationParameters
     params : RefineParameters
+    known : ndarray [S], optional
+        The surface voxels' `inconsistency` under ``labels`` and ``motion`` on
+        ``probe``, if already measured (`refine_bodies` returns it).
 
     Returns
     -------
@@ -403,7 +416,8 @@ def merge_and_prune(
     surf_points = points[surface]
     alive = np.ones(n, bool)
     into = np.arange(n)
-    u = inconsistency(surf_points, labels[surface], motion, surfaces, probe, params.quantile)
+    u = known.copy() if known is not None else inconsistency(surf_points, labels[surface], motion, surfaces,
+                                                               probe, params.quantile)
     tol = max(params.noise_factor * float(np.median(u)), params.min_voxels)
     rejected: set[tuple[int, int]] = set()
     contact = contact_counts(occupied, labels, n)
