@@ -91,7 +91,8 @@ def inconsistency(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,
             moved[idx] = points[idx] @ motion.rotations[t, b].T + motion.translations[t, b]
         return surfaces.tree(t).query(moved, k=1)[0]
 
-    # Frames are independent: threads (the KD-tree releases the GIL).
+    # In this thread: a probe frame is too little work to hand to another
+    # (two threads ran these tests about twice as slowly as one, for the GIL).
     d = np.stack(list(map(one, probe)))
     return np.quantile(d, quantile, axis=0)
 
