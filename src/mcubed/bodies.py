@@ -111,6 +111,10 @@ def body_motion(
     t_count = paths.n_frames
     rot = np.tile(np.eye(3), (t_count, n_bodies, 1, 1))
     trans = np.zeros((t_count, n_bodies, 3))
+    # The data term of every body in every frame first; only the pull towards
+    # the previous frame's rotation is sequential, and it is taken for all
+    # bodies at once, frame after frame.
+    bodies, data, lams, cbars, cbar0s = [], [], [], [], []
     for b in range(n_bodies):
         ids = np.flatnonzero(body_of_path == b)
         if ids.size == 0:
@@ -127,19 +131,31 @@ def body_motion(
         length = float(np.sqrt(w_c @ (arm0**2).sum(1))) if ids.size > 1 else 0.0
         ax_scale = max(float(paths.radii[reference, ids].max()), length, 1.0)
         data_weight = float(w_c @ (arm0**2).sum(1) + (w_ax.sum() * ax_scale**2))
-        lam = prior_weight * max(data_weight, 1e-9)
-        prev = np.eye(3)
-        order = list(range(reference, t_count)) + list(range(reference - 1, -1, -1))
-        for t in order:
-            if t == reference - 1:
-                prev = np.eye(3)
-            ct = paths.centers[t, ids]
-            cbar = w_c @ ct
-            h = np.einsum("n,ni,nj->ij", w_c, ct - cbar, arm0)
-            h += ax_scale**2 * np.einsum("nk,nik,njk->ij", w_ax, paths.axes[t, ids], a0)
-            h += lam * prev
-            r = kabsch(h[None])[0]
-            rot[t, b] = r
-            trans[t, b] = cbar - r @ cbar0
-            prev = r
+        # Contiguous, so the sums over the paths run as they do frame by frame.
+        ct = np.ascontiguousarray(paths.centers[:, ids])  # [T, n, 3]
+        cbar = w_c @ ct  # [T, 3]
+        h = np.einsum("n,tni,nj->tij", w_c, ct - cbar[:, None], arm0)
+        h += ax_scale**2 * np.einsum("nk,tnik,njk->tij", w_ax, np.ascontiguousarray(paths.axes[:, ids]), a0)
+        bodies.append(b)
+        data.append(h)
+        lams.append(prior_weight * max(data_weight, 1e-9))
+        cbars.append(cbar)
+        cbar0s.append(cbar0)
+    if not bodies:
+        return BodyMotion(rotations=rot, translations=trans)
+    bodies = np.array(bodies)
+    data = np.stack(data, axis=1)  # [T, B', 3, 3]
+    lams = np.array(lams)[:, None, None]
+    cbars = np.stack(cbars, axis=1)  # [T, B', 3]
+    cbar0s = np.stack(cbar0s)  # [B', 3]
+    prev = np.tile(np.eye(3), (len(bodies), 1, 1))
+    order = list(range(reference, t_count)) + list(range(reference - 1, -1, -1))
+    for t in order:
+        if t == reference - 1:
+            prev = np.tile(np.eye(3), (len(bodies), 1, 1))
+        r = kabsch(data[t] + lams * prev)
+        rot[t, bodies] = r
+        # One product per body, as a batched product would round differently.
+        trans[t, bodies] = cbars[t] - np.stack([ri @ ci for ri, ci in zip(r, cbar0s)])
+        prev = r
     return BodyMotion(rotations=rot, translations=trans)
