@@ -106,6 +106,21 @@ def test_tracking_keeps_split_pieces_on_the_same_material():
         prev2, prev = prev, ell
 
 
+def test_tracking_stops_when_the_labels_repeat(scenes):
+    """Rounds after the labels repeat would only repeat the fit: one ellipsoid
+    (whose labels never change) gives the same result in one round as in five,
+    fitting errors included."""
+    fit = FitParameters()
+    pts, surf, truth, _ = scenes[1]
+    one = fit_pieces(pts, surf, np.zeros(len(pts), int), 1, fit)
+    results = [track_frame(pts, surf, one, fit, MatchParameters(iterations=n)) for n in (1, 5)]
+    (lab1, ell1), (lab5, ell5) = results
+    assert np.array_equal(lab1, lab5) and not lab1.any()
+    for name in ("centers", "axes", "radii", "counts", "errors"):
+        assert np.array_equal(getattr(ell1, name), getattr(ell5, name)), name
+    assert ell5.errors[0] > 0
+
+
 def test_paper_matching_follows_moving_sets_and_keeps_the_count(scenes):
     fit, match = FitParameters(), MatchParameters(method="paper")
     pts, surf, _, _ = scenes[0]

@@ -256,15 +256,23 @@ def track_frame(
     k = len(ell)
     labels = np.zeros(len(points), dtype=np.intp)
     rounds = max(1, params.iterations)
+    before = None
     for i in range(rounds):
         labels = assign(points, ell, point_group=point_group, ell_group=ell_group)
-        fitted = fit_pieces(points, surface, labels, k, fit, weights, with_errors=i == rounds - 1)
+        # Labels as in the round before give the same fit, and every later
+        # round would repeat it (a set tracked with one ellipsoid, always):
+        # this round is the last.
+        last = i == rounds - 1 or (before is not None and np.array_equal(labels, before))
+        fitted = fit_pieces(points, surface, labels, k, fit, weights, with_errors=last)
         axes = align_axes(ell.axes, fitted.axes)
         new = EllipsoidSet(fitted.centers, axes, radii, fitted.counts, fitted.errors)
         lost = fitted.counts < max(4, fit.min_points // 2)
         if lost.any():
             new = _keep(new, ell, lost)
         ell = new
+        if last:
+            break
+        before = labels
     return labels, ell
 
 
