@@ -646,7 +646,7 @@ def _run(volumes: VolumeSequence, params: Parameters, show_progress: bool, engin
     probe = np.unique(np.linspace(0, t_count - 1, min(t_count, params.refine.probe_frames)).round().astype(int))
     probe = [int(t) for t in probe if t != 0]
     # Reading (and cleaning) the probe frames is independent work: threads.
-    crops = dict(zip(probe, map_ordered(lambda t: occupancy_crop(volumes.frame(t)), probe)))
+    crops = dict(zip(probe, map_ordered(lambda t: _compact_crop(volumes.frame(t)), probe)))
     ref_labels, motion, known = refine_bodies(ref_occupied, ref_voxels.surface, normals0, ref_labels, motion,
                                               surfaces, crops, reg, params.refine)
     ref_labels, motion, mapping = merge_and_prune(ref_occupied, ref_voxels.surface, normals0, ref_labels,
@@ -771,6 +771,14 @@ def _run(volumes: VolumeSequence, params: Parameters, show_progress: bool, engin
         parameters=params,
         missing_frames=[int(t) for t in missing],
     )
+
+
+def _compact_crop(volume: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`occupancy_crop` copied out of its frame: the probe frames' crops are
+    looked up thousands of times, and a view of the whole frame would be copied
+    flat at each lookup (and would keep the whole frame in memory)."""
+    lo, crop = occupancy_crop(volume)
+    return lo, np.ascontiguousarray(crop)
 
 
 def _held_paths(paths: Paths, present: np.ndarray, n_frames: int) -> Paths:
