@@ -184,7 +184,6 @@ def find_missed_bodies(
     added = 0
     min_size = max(12, int(params.min_part * len(surface_points)))
     u = inconsistency(surface_points, labels, motion, surfaces, probe, params.quantile)
-    start_u = u
     tol = max(params.noise_factor * float(np.median(u)), params.min_voxels)
     near = cKDTree(surface_points)
     for comp in _components(surface_points, u > tol):
@@ -224,7 +223,7 @@ def find_missed_bodies(
             continue
         labels, motion = trial, with_part(None)
         added += 1
-    return labels, motion, added, start_u
+    return labels, motion, added, u
 
 
 def refine_bodies(
