@@ -111,7 +111,7 @@ def test_tracking_stops_when_the_labels_repeat(scenes):
     (whose labels never change) gives the same result in one round as in five,
     fitting errors included."""
     fit = FitParameters()
-    pts, surf, truth, _ = scenes[1]
+    pts, surf, _, _ = scenes[1]
     one = fit_pieces(pts, surf, np.zeros(len(pts), int), 1, fit)
     results = [track_frame(pts, surf, one, fit, MatchParameters(iterations=n)) for n in (1, 5)]
     (lab1, ell1), (lab5, ell5) = results
