@@ -171,7 +171,9 @@ def assign(points: np.ndarray, ell: EllipsoidSet, point_group: np.ndarray | None
         coef.append(np.where(ell_group[:, None] == groups[None, :], 0.0, _OTHER_GROUP))
     coef = np.concatenate(coef, axis=1)  # [K, 10 + groups]
     n_mono = coef.shape[1]
-    chunk = max(1, (1 << 22) // k)  # bounds the [points, K] block
+    # Blocks of about 32k depths (256 kB): each is reduced by argmin while still
+    # in cache (a fifth faster than one block for all points).
+    chunk = max(1, (1 << 15) // k)
     for s in range(0, n, chunk):
         # The monomials are built as rows (contiguous), then used transposed:
         # joining [N, 3] blocks column-wise costs NumPy ten times as much.
