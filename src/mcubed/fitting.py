@@ -109,8 +109,10 @@ def fit_pieces(
         Measure the fitting errors (see `fit_ellipsoids`).
     """
     if params.solid:
+        if not with_errors:
+            return fit_ellipsoids(points, labels, k, solid=True, weights=weights, with_errors=False)
         return fit_ellipsoids(points, labels, k, solid=True, weights=weights, error_points=points[surface],
-                              error_labels=labels[surface], with_errors=with_errors)
+                              error_labels=labels[surface])
     return fit_ellipsoids(points[surface], labels[surface], k,
                           weights=None if weights is None else weights[surface], with_errors=with_errors)
 
