@@ -112,7 +112,8 @@ def _best_start(templates: Templates, tree, starts: list[np.ndarray], joints: np
 
 def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotion,
                       parents: np.ndarray, joints: np.ndarray, reg: RegistrationParameters,
-                      params: TrackingParameters, reference: int = 0) -> BodyMotion:
+                      params: TrackingParameters, reference: int = 0,
+                      fast: np.ndarray | None = None) -> BodyMotion:
     """Poses of the fast bodies tracked down the skeleton (see the module notes).
 
     Parameters
@@ -126,14 +127,20 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
         Reference-frame joint by which each body hangs from its parent.
     reg : RegistrationParameters
     params : TrackingParameters
+    fast : ndarray [B] bool, optional
+        `fast_bodies` of these templates and poses, if the caller has it.
 
     Returns
     -------
     BodyMotion
         The same object when no body is fast.
     """
-    fast = fast_bodies(templates, motion, params) & (parents >= 0)
-    if not params.enabled or not fast.any():
+    if not params.enabled:
+        return motion
+    if fast is None:
+        fast = fast_bodies(templates, motion, params)
+    fast = fast & (parents >= 0)
+    if not fast.any():
         return motion
     rot = motion.rotations.copy()
     trans = motion.translations.copy()
