@@ -188,8 +188,10 @@ def test_bvh_round_trip_reproduces_joint_positions(any_run):
     world = pos[:, order] @ bvh_axes(int(r.volumes.grid.up))  # the file is Y up
     err = np.linalg.norm(world - expected, axis=-1) / r.volumes.grid.voxel_size
     assert err.max() < 0.1
-    # Upright in the file: the subject's up is the file's +Y.
-    assert np.ptp(pos[0, :, 1]) == pytest.approx(np.ptp(expected[0, :, int(r.volumes.grid.up)]))
+    # Upright in the file: the subject's up is the file's +Y (to the file's
+    # written precision; another axis would be off by whole voxels).
+    assert np.ptp(pos[0, :, 1]) == pytest.approx(np.ptp(expected[0, :, int(r.volumes.grid.up)]),
+                                                 abs=0.01 * r.volumes.grid.voxel_size)
 
 
 def test_results_are_deterministic(tmp_path):
