@@ -207,6 +207,22 @@ def test_assign_equals_the_brute_force_depths_within_groups():
     assert np.array_equal(assign(pts, ell, point_group, ell_group), np.argmin(depth, axis=1))
 
 
+def test_assign_with_cached_monomials_matches_fresh_calls():
+    """Monomials built once for a fixed origin serve every later set of
+    ellipsoids (the rounds of tracking) as if built anew."""
+    rng = np.random.default_rng(4)
+    k = 7
+    pts = rng.uniform(-5, 45, (20000, 3))  # several blocks of points
+    cache: dict = {}
+    origin = np.array([20.0, 20.0, 20.0])
+    for _ in range(3):
+        ell = EllipsoidSet(rng.uniform(0, 40, (k, 3)), np.stack([random_rotation(rng) for _ in range(k)]),
+                           rng.uniform(2, 9, (k, 3)), np.ones(k, int), np.zeros(k))
+        expected = np.argmin(normalised_radius(pts, ell), axis=1)
+        assert np.array_equal(assign(pts, ell, origin=origin, cache=cache), expected)
+    assert len(cache) > 1
+
+
 def test_align_axes_undoes_permutations_and_flips():
     rng = np.random.default_rng(7)
     ref = np.stack([random_rotation(rng) for _ in range(6)])

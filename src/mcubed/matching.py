@@ -139,7 +139,8 @@ _OTHER_GROUP = 1e12
 
 
 def assign(points: np.ndarray, ell: EllipsoidSet, point_group: np.ndarray | None = None,
-           ell_group: np.ndarray | None = None) -> np.ndarray:
+           ell_group: np.ndarray | None = None, origin: np.ndarray | None = None,
+           cache: dict | None = None) -> np.ndarray:
     """Index of the ellipsoid in which each point lies relatively deepest.
 
     The squared normalised radius ``(x − c)ᵀ A (x − c)`` with
@@ -148,12 +149,18 @@ def assign(points: np.ndarray, ell: EllipsoidSet, point_group: np.ndarray | None
     (points are centred first so the monomials stay small and the cancellation
     harmless). With ``point_group`` and ``ell_group``, a point is only given to an
     ellipsoid of its own group.
+
+    ``origin`` (default: the ellipsoids' mean centre) is where the points are
+    centred; a caller that assigns the same points again and again (the rounds
+    of `track_frame`) fixes it and passes the same ``cache`` dict each time, so
+    the monomials are built once.
     """
     n, k = len(points), len(ell)
     label = np.full(n, -1, dtype=np.intp)
     if n == 0 or k == 0:
         return label
-    origin = ell.centers.mean(axis=0)
+    if origin is None:
+        origin = ell.centers.mean(axis=0)
     x = points - origin
     c = ell.centers - origin
     a = np.einsum("kij,kj,klj->kil", ell.axes, 1.0 / ell.radii**2, ell.axes)
@@ -175,18 +182,22 @@ def assign(points: np.ndarray, ell: EllipsoidSet, point_group: np.ndarray | None
     # in cache (a fifth faster than one block for all points).
     chunk = max(1, (1 << 15) // k)
     for s in range(0, n, chunk):
-        # The monomials are built as rows (contiguous), then used transposed:
-        # joining [N, 3] blocks column-wise costs NumPy ten times as much.
-        xs = np.ascontiguousarray(x[s : s + chunk].T)
-        mono = np.empty((n_mono, xs.shape[1]))
-        np.multiply(xs, xs, out=mono[0:3])
-        np.multiply(xs[0], xs[1], out=mono[3])
-        np.multiply(xs[0], xs[2], out=mono[4])
-        np.multiply(xs[1], xs[2], out=mono[5])
-        mono[6:9] = xs
-        mono[9] = 1.0
-        if point_group is not None:
-            mono[10:] = point_group[None, s : s + chunk] == groups[:, None]
+        mono = None if cache is None else cache.get(s)
+        if mono is None:
+            # The monomials are built as rows (contiguous), then used transposed:
+            # joining [N, 3] blocks column-wise costs NumPy ten times as much.
+            xs = np.ascontiguousarray(x[s : s + chunk].T)
+            mono = np.empty((n_mono, xs.shape[1]))
+            np.multiply(xs, xs, out=mono[0:3])
+            np.multiply(xs[0], xs[1], out=mono[3])
+            np.multiply(xs[0], xs[2], out=mono[4])
+            np.multiply(xs[1], xs[2], out=mono[5])
+            mono[6:9] = xs
+            mono[9] = 1.0
+            if point_group is not None:
+                mono[10:] = point_group[None, s : s + chunk] == groups[:, None]
+            if cache is not None:
+                cache[s] = mono
         label[s : s + chunk] = np.argmin(mono.T @ coef.T, axis=1)
     return label
 
@@ -259,8 +270,11 @@ def track_frame(
     labels = np.zeros(len(points), dtype=np.intp)
     rounds = max(1, params.iterations)
     before = None
+    # The same points every round: their monomials are built once (`assign`).
+    origin = predicted.centers.mean(axis=0)
+    cache: dict = {}
     for i in range(rounds):
-        labels = assign(points, ell, point_group=point_group, ell_group=ell_group)
+        labels = assign(points, ell, point_group=point_group, ell_group=ell_group, origin=origin, cache=cache)
         # Labels as in the round before give the same fit, and every later
         # round would repeat it (a set tracked with one ellipsoid, always):
         # this round is the last.
