@@ -161,7 +161,7 @@ def assign(points: np.ndarray, ell: EllipsoidSet, point_group: np.ndarray | None
         return label
     if origin is None:
         origin = ell.centers.mean(axis=0)
-    x = points - origin
+    x = None  # the centred points, needed only for monomials not cached
     c = ell.centers - origin
     a = np.einsum("kij,kj,klj->kil", ell.axes, 1.0 / ell.radii**2, ell.axes)
     ac = np.einsum("kij,kj->ki", a, c)
@@ -184,6 +184,8 @@ def assign(points: np.ndarray, ell: EllipsoidSet, point_group: np.ndarray | None
     for s in range(0, n, chunk):
         mono = None if cache is None else cache.get(s)
         if mono is None:
+            if x is None:
+                x = points - origin
             # The monomials are built as rows (contiguous), then used transposed:
             # joining [N, 3] blocks column-wise costs NumPy ten times as much.
             xs = np.ascontiguousarray(x[s : s + chunk].T)
