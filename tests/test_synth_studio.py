@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import shutil
+from dataclasses import replace
 
 import imageio.v3 as iio
 import numpy as np
@@ -15,6 +16,8 @@ from mcubed.cli import main
 from mcubed.groundtruth import GroundTruth
 from mcubed.mesh_files import MeshSequence
 from mcubed.studio.cameras import Camera, read_cameras_json, ring_cameras
+from mcubed.studio.dataset import open_studio
+from mcubed.studio.hull_sequence import CarveOptions, StudioCarver
 from mcubed.studio.raster import rasterize
 from mcubed.studio.render import (
     NOISE_STD,
@@ -263,6 +266,25 @@ def test_soft_shadow_darkens_only_the_floor_near_the_subject(arm_studio, tmp_pat
             if shadowed.any():
                 assert np.argwhere(shadowed)[:, 0].max() > np.argwhere(mask)[:, 0].min()
     assert darker > 20
+
+
+def test_background_subtraction_keeps_every_part_of_the_human(tmp_path):
+    """Silhouettes taken from the rendered images (not the exact masks) hold the
+    whole subject: off a one-pixel rim, at most a few percent of any view's
+    silhouette is missing (a body the wall's own hue, or shaded within the
+    noise of a dark wall, went missing whole: 3 to 6 % of every view)."""
+    root = tmp_path / "human"
+    render_studio(model_subject(SUBJECTS["human"](n_frames=2)), root, n_cameras=4, size=(320, 240))
+    studio = open_studio(root)
+    carver = StudioCarver(replace(studio, masks=None), CarveOptions(resolution=32))
+    missing = []
+    for t in range(2):
+        for name, sil in zip(studio.names, carver.masks(t)):
+            exact = iio.imread(root / "masks" / name / f"{t:06d}.png") > 0
+            inner = ndimage.binary_erosion(exact, iterations=2)
+            missing.append((inner & ~sil).sum() / exact.sum())
+    assert max(missing) < 0.03
+    assert np.mean(missing) < 0.015
 
 
 def test_mesh_sequence_studio(tmp_path):

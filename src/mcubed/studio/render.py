@@ -6,7 +6,7 @@
     The calibration (`mcubed.studio.cameras`).
 ``images/<cam>/<frame:06d>.png``
     Colour images: a textured, Lambert-shaded subject in a textured studio
-    (checkered floor, striped cylindrical wall), with seeded Gaussian sensor noise.
+    (checkered floor, striped light grey cylindrical wall), with seeded Gaussian sensor noise.
 ``masks/<cam>/<frame:06d>.png``
     Exact silhouettes (255 = subject), from the same rasterisation.
 ``background/<cam>.png``
@@ -292,7 +292,15 @@ def _studio(subject: StudioSubject, cameras: list[Camera]) -> _Studio:
 
 
 def _studio_albedo(st: _Studio, points: np.ndarray, kind: np.ndarray) -> np.ndarray:
-    """Checkered floor (period a third of the subject's extent), striped wall."""
+    """Checkered floor (period a third of the subject's extent), striped wall.
+
+    The wall is a light neutral grey, as a studio's backdrop is: a coloured one
+    gave one of the subject's bodies its hue (the human's head, dark blue on a
+    blue-grey wall), which background subtraction cannot tell from the wall's
+    shadow, and a dark one left shaded parts of the subject within the noise of
+    the wall's colour. Either way parts went missing from the silhouettes, and
+    from every visual hull carved from them.
+    """
     a, b = _axes(st.up)
     period = st.scale / 3.0
     rel = points - st.centre
@@ -301,7 +309,7 @@ def _studio_albedo(st: _Studio, points: np.ndarray, kind: np.ndarray) -> np.ndar
     ang = np.arctan2(rel[:, b], rel[:, a])
     stripe = 0.5 + 0.5 * np.sin(48.0 * ang)
     band = 0.5 + 0.5 * np.sin(2.0 * np.pi * points[:, st.up] / (0.5 * st.scale))
-    wall = np.array([0.35, 0.42, 0.55]) * (0.7 + 0.2 * stripe + 0.1 * band)[:, None]
+    wall = np.full(3, 0.75) * (0.7 + 0.2 * stripe + 0.1 * band)[:, None]
     return np.where((kind == 0)[:, None], floor, wall)
 
 
