@@ -6,8 +6,9 @@ sensor noise, empty-studio backgrounds), its silhouettes are taken by
 background subtraction (`mcubed.studio.silhouettes`, not the renderer's exact
 masks) and its visual hull carved at ``--voxel-size`` (`mcubed carve`), and
 the pipeline runs on the hulls with its defaults and with ``--joints paper``.
-Printed: the time per frame of rendering, silhouettes + carving and the
-pipeline, and, as `mcubed evaluate` computes them against the studio's
+Printed: how well the silhouettes agree with the renderer's exact masks (IoU
+per view, five frames), the time per frame of rendering, silhouettes + carving
+and the pipeline, and, as `mcubed evaluate` computes them against the studio's
 ground truth, the key joints (shoulders, elbows, hips, knees) found and their
 mean error, all joints, the bone lengths' variation and the joints'
 acceleration over the truth's.
@@ -49,7 +50,7 @@ from mcubed.pipeline import Parameters, run
 from mcubed.studio.dataset import open_studio
 from mcubed.studio.hull_sequence import CarveOptions, StudioCarver, write_carved
 from mcubed.studio.render import model_subject, render_studio
-from mcubed.studio.silhouettes import clean_mask, subtract_background
+from mcubed.studio.silhouettes import clean_mask, sample_indices, subtract_background
 from mcubed.synth.bvh_body import bvh_model
 from mcubed.synth.subjects import SUBJECTS
 from mcubed.volumes import VolumeSequence, open_volumes
@@ -95,6 +96,19 @@ def _flipped(carver: StudioCarver, fraction: float, seed: int):
         return out
 
     return masks_of
+
+
+def silhouette_agreement(carver: StudioCarver, studio_dir: Path, count: int = 5) -> np.ndarray:
+    """IoU of the background subtraction's silhouettes with the renderer's exact
+    masks, every view of ``count`` frames spread over the sequence."""
+    import imageio.v3 as iio
+
+    ious = []
+    for t in sample_indices(carver.studio.n_frames, count):
+        for name, sil in zip(carver.studio.names, carver.masks(int(t))):
+            exact = iio.imread(studio_dir / "masks" / name / f"{int(t):06d}.png") > 0
+            ious.append((sil & exact).sum() / max((sil | exact).sum(), 1))
+    return np.array(ious)
 
 
 def robustness(studio, studio_dir: Path, voxel_size: float, seed: int) -> None:
@@ -167,6 +181,9 @@ def main(argv=None) -> int:
                   f"visual hulls at {args.voxel_size:g}")
             robustness(studio, studio_dir, args.voxel_size, args.seed)
             return 0
+        ious = silhouette_agreement(StudioCarver(studio, CarveOptions(voxel_size=args.voxel_size)), studio_dir)
+        print(f"silhouettes by background subtraction against the exact masks ({len(ious)} views): "
+              f"IoU mean {ious.mean():.3f}, min {ious.min():.3f}")
         start = time.perf_counter()
         summary = write_carved(studio, Path(tmp) / "hulls", CarveOptions(voxel_size=args.voxel_size))
         carve_ms = 1000 * (time.perf_counter() - start) / summary["frames"]
