@@ -21,8 +21,13 @@ Usage::
     python benchmarks/bench_studio.py [--subject cmu|human|robot_arm|quadruped]
         [--cameras 8] [--size 640x480] [--voxel-size 0.02] [--frames N] [--studio DIR]
     python benchmarks/bench_studio.py --robustness [...]
+    python benchmarks/bench_studio.py --subject human --frames 90 --seeds 0,1,2
 
-``--studio DIR`` keeps the rendered studio there and reuses it when it exists.
+``--studio DIR`` keeps the rendered studio there and reuses it when it exists
+(``DIR_s<seed>`` for each of several ``--seeds``). A single seed's figures move
+a long way with small changes to the silhouettes; ``--seeds`` renders a studio
+per seed (the built-in subject's motion phases and the sensor noise) and adds a
+line of the key joints over all of them.
 
 ``--robustness`` runs the default pipeline on the same grid through degraded
 acquisitions instead, one row each: the clean studio; silhouette noise, a
@@ -146,26 +151,12 @@ def robustness(studio, studio_dir: Path, voxel_size: float, seed: int) -> None:
               flush=True)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--subject", default=None, help="cmu (default with ../shared/data) or a built-in subject")
-    ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
-    ap.add_argument("--cameras", type=int, default=8)
-    ap.add_argument("--size", default="640x480")
-    ap.add_argument("--voxel-size", type=float, default=0.02)
-    ap.add_argument("--frames", type=int, default=None)
-    ap.add_argument("--every", type=int, default=4)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--studio", type=Path, default=None, help="keep (or reuse) the rendered studio here")
-    ap.add_argument("--robustness", action="store_true",
-                    help="the default pipeline through degraded silhouettes, cameras and calibration")
-    args = ap.parse_args(argv)
-    if args.subject is None:
-        args.subject = "cmu" if (args.data / "cmu_131_01_walk.bvh").exists() else "human"
-    width, height = (int(v) for v in args.size.lower().split("x"))
-
+def run_studio(args, studio_arg: Path | None, size: tuple[int, int]):
+    """Render (or reuse) one studio, carve it and run the pipeline on it; returns
+    the default joints' evaluation (None for ``--robustness``)."""
+    width, height = size
     with tempfile.TemporaryDirectory() as tmp:
-        studio_dir = args.studio or Path(tmp) / "studio"
+        studio_dir = studio_arg or Path(tmp) / "studio"
         if not (studio_dir / "cameras.json").exists():
             seq = _subject(args)
             start = time.perf_counter()
@@ -180,7 +171,7 @@ def main(argv=None) -> int:
             print(f"{args.subject}: {studio.n_frames} frames, {len(studio.cameras)} views, "
                   f"visual hulls at {args.voxel_size:g}")
             robustness(studio, studio_dir, args.voxel_size, args.seed)
-            return 0
+            return None
         ious = silhouette_agreement(StudioCarver(studio, CarveOptions(voxel_size=args.voxel_size)), studio_dir)
         print(f"silhouettes by background subtraction against the exact masks ({len(ious)} views): "
               f"IoU mean {ious.mean():.3f}, min {ious.min():.3f}")
@@ -194,6 +185,7 @@ def main(argv=None) -> int:
               f"{summary['occupied_mean']:.0f} voxels per frame")
         print(f"  {'joints':13s} {'key found':>9s} {'key err':>8s} {'all found':>9s} {'err':>7s} "
               f"{'bone CV med/max %':>17s} {'accel x':>7s} {'ms/frame':>8s}")
+        default_ev = None
         for mode, params in {"default": Parameters(), "paper joints": replace(Parameters(), joints="paper")}.items():
             start = time.perf_counter()
             result = run(volumes, params)
@@ -206,6 +198,48 @@ def main(argv=None) -> int:
             if mode == "default":
                 print(f"  {'':13s} key joints missed: {', '.join(ev.key_missed) or 'none'}; "
                       f"{result.n_bodies} bodies")
+                default_ev = ev
+    return default_ev
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--subject", default=None, help="cmu (default with ../shared/data) or a built-in subject")
+    ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    ap.add_argument("--cameras", type=int, default=8)
+    ap.add_argument("--size", default="640x480")
+    ap.add_argument("--voxel-size", type=float, default=0.02)
+    ap.add_argument("--frames", type=int, default=None)
+    ap.add_argument("--every", type=int, default=4)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", default=None,
+                    help="comma-separated seeds of a built-in subject's motion (and of the sensor "
+                         "noise), one studio each, then the key joints over all of them")
+    ap.add_argument("--studio", type=Path, default=None, help="keep (or reuse) the rendered studio here")
+    ap.add_argument("--robustness", action="store_true",
+                    help="the default pipeline through degraded silhouettes, cameras and calibration")
+    args = ap.parse_args(argv)
+    if args.subject is None:
+        args.subject = "cmu" if (args.data / "cmu_131_01_walk.bvh").exists() else "human"
+    width, height = (int(v) for v in args.size.lower().split("x"))
+
+    seeds = [int(v) for v in args.seeds.split(",")] if args.seeds else [args.seed]
+    if args.robustness:
+        seeds = seeds[:1]
+    found = total = 0
+    errors = []  # every found key joint's error over the seeds (world units)
+    for seed in seeds:
+        studio_arg = args.studio
+        if studio_arg is not None and len(seeds) > 1:
+            studio_arg = studio_arg.with_name(f"{studio_arg.name}_s{seed}")
+        ev = run_studio(argparse.Namespace(**{**vars(args), "seed": seed}), studio_arg, (width, height))
+        if ev is not None:
+            found += ev.n_key_found
+            total += ev.n_key_joints
+            errors += [j.error_voxels * ev.voxel_size for j in ev.joints if j.key and j.found]
+    if len(seeds) > 1:
+        print(f"seeds {','.join(map(str, seeds))}: key joints {found}/{total}, mean key error "
+              f"{_f(float(np.mean(errors)) if errors else None, '.4f')} over the found ones (default joints)")
     return 0
 
 
