@@ -151,10 +151,10 @@ def robustness(studio, studio_dir: Path, voxel_size: float, seed: int) -> None:
               flush=True)
 
 
-def run_studio(args, studio_arg: Path | None, size: tuple[int, int]):
+def run_studio(args, studio_arg: Path | None):
     """Render (or reuse) one studio, carve it and run the pipeline on it; returns
     the default joints' evaluation (None for ``--robustness``)."""
-    width, height = size
+    width, height = (int(v) for v in args.size.lower().split("x"))
     with tempfile.TemporaryDirectory() as tmp:
         studio_dir = studio_arg or Path(tmp) / "studio"
         if not (studio_dir / "cameras.json").exists():
@@ -221,8 +221,6 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.subject is None:
         args.subject = "cmu" if (args.data / "cmu_131_01_walk.bvh").exists() else "human"
-    width, height = (int(v) for v in args.size.lower().split("x"))
-
     seeds = [int(v) for v in args.seeds.split(",")] if args.seeds else [args.seed]
     if args.robustness:
         seeds = seeds[:1]
@@ -232,7 +230,7 @@ def main(argv=None) -> int:
         studio_arg = args.studio
         if studio_arg is not None and len(seeds) > 1:
             studio_arg = studio_arg.with_name(f"{studio_arg.name}_s{seed}")
-        ev = run_studio(argparse.Namespace(**{**vars(args), "seed": seed}), studio_arg, (width, height))
+        ev = run_studio(argparse.Namespace(**{**vars(args), "seed": seed}), studio_arg)
         if ev is not None:
             found += ev.n_key_found
             total += ev.n_key_joints
