@@ -46,7 +46,6 @@ def _rod_scene(angle_deg: float) -> np.ndarray:
     return (block | rod | fin).reshape(SHAPE), turn
 
 
-
 def test_merge_joins_a_body_cut_in_two_and_keeps_its_moving_neighbour():
     angles = [0.0, 12.0, 24.0, 36.0, 24.0, 12.0]
     scenes = [_rod_scene(a) for a in angles]
