@@ -31,10 +31,10 @@ import multiprocessing
 import time
 
 import numpy as np
-from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
 from mcubed import pipeline
+from mcubed.neighbours import SurfaceTree
 from mcubed.parallel import Processes, Threads
 from mcubed.synth.render import render_sequence
 from mcubed.synth.subjects import SUBJECTS
@@ -51,9 +51,9 @@ def _kd_queries(rounds: int) -> None:
     rng = np.random.default_rng(0)
     surface = np.round(rng.uniform(0, 100, (5600, 3)))  # a frame's surface voxels, roughly
     queries = surface[rng.choice(len(surface), 2800)] + rng.normal(0, 0.5, (2800, 3))
-    tree = cKDTree(surface, leafsize=32)
+    tree = SurfaceTree(surface)
     for _ in range(rounds):
-        tree.query(queries, k=1)
+        tree.query(queries)
 
 
 def _small_numpy(rounds: int) -> None:

@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import inspect
-
 import numpy as np
 import pytest
 from analytic import axis_angle, rotation_angle_deg
-from scipy.spatial import cKDTree
 
 from mcubed.bodies import BodyMotion
+from mcubed.neighbours import SurfaceTree
 from mcubed.registration import (
+    FrameSurfaces,
     RegistrationParameters,
     Templates,
     register_frame,
@@ -19,21 +18,13 @@ from mcubed.registration import (
 )
 from mcubed.surface import frame_voxels
 
-# register_frame takes the frame's surface voxels, or (newer) their search tree; and
-# register_sequence a list of them, or (newer) a FrameSurfaces: test whichever is there.
-_TAKES_TREE = "tree" in inspect.signature(register_frame).parameters
+
+def _target(points: np.ndarray) -> SurfaceTree:
+    return SurfaceTree(points)
 
 
-def _target(points: np.ndarray):
-    return cKDTree(points) if _TAKES_TREE else points
-
-
-def _targets(points: list[np.ndarray]):
-    if _TAKES_TREE:
-        from mcubed.registration import FrameSurfaces
-
-        return FrameSurfaces(points)
-    return points
+def _targets(points: list[np.ndarray]) -> FrameSurfaces:
+    return FrameSurfaces(points)
 
 
 SHAPE = (72, 72, 72)

@@ -89,7 +89,7 @@ def inconsistency(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,
         moved = np.empty((len(points), 3))
         for b, idx in zip(bodies, members):
             moved[idx] = points[idx] @ motion.rotations[t, b].T + motion.translations[t, b]
-        return surfaces.tree(t).query(moved, k=1)[0]
+        return surfaces.tree(t).query(moved)[0]
 
     # In this thread: a probe frame is too little work to hand to another
     # (two threads ran these tests about twice as slowly as one, for the GIL).
@@ -347,7 +347,7 @@ def _one_body(points, normals, labels, small, large, motion, surfaces, probe, re
         tree = surfaces.tree(t)
         r, tr, _ = register_frame(tpl, tree, motion.rotations[t, large][None],
                                   motion.translations[t, large][None], shared_reg)
-        return tree.query(points[both] @ r[0].T + tr[0], k=1)[0]
+        return tree.query(points[both] @ r[0].T + tr[0])[0]
 
     joint = np.stack(list(map(shared, probe)))
     u_joint = np.quantile(joint, params.quantile, axis=0) > tol

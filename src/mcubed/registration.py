@@ -19,9 +19,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.spatial import cKDTree
-
 from .bodies import BodyMotion
+from .neighbours import SurfaceTree
 from .parallel import Threads
 from .progress import progress
 
@@ -137,7 +136,7 @@ class FrameSurfaces:
 
     def __init__(self, points: list[np.ndarray]):
         self.points = points
-        self._trees: dict[int, cKDTree] = {}
+        self._trees: dict[int, SurfaceTree] = {}
 
     def __len__(self) -> int:
         return len(self.points)
@@ -147,13 +146,12 @@ class FrameSurfaces:
         # than sending them.
         return {"points": self.points, "_trees": {}}
 
-    def tree(self, t: int) -> cKDTree:
+    def tree(self, t: int) -> SurfaceTree:
         tree = self._trees.get(t)
         if tree is None:
             # Built at most once per frame even when threads ask together: a
             # duplicate build would only cost time, never change a result.
-            # Larger leaves than SciPy's default query surface voxels faster.
-            tree = self._trees.setdefault(t, cKDTree(self.points[t], leafsize=32))
+            tree = self._trees.setdefault(t, SurfaceTree(self.points[t]))
         return tree
 
 
@@ -178,7 +176,7 @@ def rodrigues(omega: np.ndarray) -> np.ndarray:
 
 def register_frame(
     templates: Templates,
-    tree: cKDTree,
+    tree: SurfaceTree,
     rotations: np.ndarray,
     translations: np.ndarray,
     params: RegistrationParameters,
@@ -193,7 +191,7 @@ def register_frame(
     Parameters
     ----------
     templates : Templates
-    tree : cKDTree
+    tree : SurfaceTree
         Search tree of the frame's surface voxels.
     rotations, translations : ndarray [B, 3, 3], [B, 3]
         Starting poses.
@@ -226,7 +224,7 @@ def register_frame(
         rt = rot.transpose(0, 2, 1)
         x = p @ rt + trans[:, None, :]  # [B, M, 3]
         n = pn @ rt
-        found, idx = tree.query(x[valid], k=1)
+        found, idx = tree.query(x[valid])
         dist = np.full(valid.shape, np.inf)
         dist[valid] = found
         y = x.copy()
@@ -280,14 +278,14 @@ def _add_anchor(ata: np.ndarray, atb: np.ndarray, anchors, rot: np.ndarray, tran
     atb += weight[:, None] * np.einsum("bei,be->bi", a, r)
 
 
-def outlier_fraction(templates: Templates, tree: cKDTree, rot: np.ndarray, trans: np.ndarray,
+def outlier_fraction(templates: Templates, tree: SurfaceTree, rot: np.ndarray, trans: np.ndarray,
                      tol: float) -> np.ndarray:
     """Fraction of each body's template points farther than ``tol`` from the frame's
     surface under the poses (a fit score that trimming cannot hide)."""
     p, _, valid = templates.padded()
     x = p @ rot.transpose(0, 2, 1) + trans[:, None, :]
     far = np.zeros(valid.shape)
-    far[valid] = tree.query(x[valid], k=1)[0] > tol
+    far[valid] = tree.query(x[valid])[0] > tol
     return far.sum(axis=1) / np.maximum(valid.sum(axis=1), 1)
 
 
