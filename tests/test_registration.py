@@ -177,3 +177,32 @@ def test_rodrigues_matches_axis_angle():
         omega = np.deg2rad(angle) * axis / np.linalg.norm(axis)
         assert rodrigues(omega) == pytest.approx(axis_angle(axis, angle))
     assert rodrigues(np.zeros((2, 3))) == pytest.approx(np.stack([np.eye(3)] * 2))
+
+
+def test_batches_cover_the_bodies_with_points_and_keep_results():
+    # One large body beside many small ones: batched by size, each body's
+    # registration the same as when all are padded together.
+    rng = np.random.default_rng(4)
+    sizes = [250, 240, 12, 10, 9, 8, 8, 7, 6, 5, 5, 0]
+    body = np.repeat(np.arange(len(sizes)), sizes)
+    pts = rng.normal(0, 5, (len(body), 3)) + 20 * body[:, None]
+    nrm = rng.normal(size=(len(body), 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    tpl = Templates(pts, nrm, body, len(sizes))
+    batches = tpl.batches()
+    assert len(batches) > 1
+    covered = np.sort(np.concatenate([ids for ids, _ in batches]))
+    np.testing.assert_array_equal(covered, np.flatnonzero(np.array(sizes) > 0))
+    target = pts + np.array([0.4, -0.3, 0.2])
+    tree = SurfaceTree(target)
+    r0, t0 = np.tile(np.eye(3), (len(sizes), 1, 1)), np.zeros((len(sizes), 3))
+    params = RegistrationParameters()
+    rot, trans, res = register_frame(tpl, tree, r0, t0, params)
+    from mcubed.registration import _register_padded
+
+    rot_all, trans_all, res_all = _register_padded(tpl, tree, r0, t0, params, None, 0.2)
+    np.testing.assert_allclose(rot, rot_all, atol=1e-12)
+    np.testing.assert_allclose(trans, trans_all, atol=1e-9)
+    np.testing.assert_allclose(res, res_all, atol=1e-12)
+    # The empty body keeps its pose.
+    np.testing.assert_array_equal(rot[-1], np.eye(3))

@@ -25,6 +25,10 @@ from .parallel import Threads
 from .progress import progress
 
 
+#: Fixed cost of one more batch of bodies in `register_frame`, in padded points.
+_BATCH_COST = 1000
+
+
 @dataclass(frozen=True)
 class RegistrationParameters:
     """Parameters of the per-frame ICP.
@@ -77,6 +81,7 @@ class Templates:
     body: np.ndarray
     n_bodies: int
     _padded: tuple | None = field(default=None, init=False, repr=False, compare=False)
+    _batches: list | None = field(default=None, init=False, repr=False, compare=False)
 
     def take(self, bodies: np.ndarray) -> "Templates":
         """The templates of some bodies, renumbered 0, 1, ... in the given order."""
@@ -105,6 +110,45 @@ class Templates:
             valid[self.body, col] = True
             self._padded = (pts, nrm, valid)
         return self._padded
+
+    def batches(self) -> list[tuple[np.ndarray, "Templates"]]:
+        """The bodies with points in batches of similar size, each with its own
+        templates: (body indices, `take` of them).
+
+        Padding every body to the largest one's points costs as much as the
+        padded points; with many small bodies beside a few large ones (the
+        candidate bodies before merging: 62 on the built-in quadruped, 3156
+        points padded to 15500) most of the work is padding. Bodies sorted by
+        size are cut into the runs that minimise the padded points plus a
+        fixed cost per batch (``_BATCH_COST`` points, about what one more pass
+        of the ICP's NumPy calls costs). Bodies without points are left out:
+        they keep their poses.
+        """
+        if self._batches is None:
+            counts = np.bincount(self.body, minlength=self.n_bodies)
+            order = np.argsort(-counts, kind="stable")
+            order = order[counts[order] > 0]
+            c = counts[order]
+            n = len(c)
+            runs = [order]
+            if n and n * c[0] > c.sum() + _BATCH_COST:  # (else one batch is best)
+                # best[j]: least cost of the n largest bodies' first j; cut[j]:
+                # where the last batch of that best split starts.
+                best = np.zeros(n + 1)
+                cut = np.zeros(n + 1, dtype=np.int64)
+                for j in range(1, n + 1):
+                    costs = best[:j] + (j - np.arange(j)) * c[:j] + _BATCH_COST
+                    cut[j] = int(np.argmin(costs))
+                    best[j] = costs[cut[j]]
+                runs, j = [], n
+                while j > 0:
+                    runs.append(order[cut[j]:j])
+                    j = cut[j]
+            if len(runs) == 1 and n == self.n_bodies:
+                self._batches = [(np.arange(n), self)]
+            else:
+                self._batches = [(np.sort(r), self.take(np.sort(r))) for r in runs[::-1] if len(r)]
+        return self._batches
 
     @classmethod
     def from_labels(cls, points: np.ndarray, normals: np.ndarray, labels: np.ndarray,
@@ -186,7 +230,8 @@ def register_frame(
     """Refine all bodies' poses in one frame by point-to-plane ICP.
 
     The planes are the template's own (its normals carried by the current pose),
-    so frames need no normals of their own.
+    so frames need no normals of their own. Bodies are independent: they are
+    solved together, in batches of similar size (`Templates.batches`).
 
     Parameters
     ----------
@@ -209,6 +254,22 @@ def register_frame(
     residual : ndarray [B]
         RMS point-to-plane distance of the kept correspondences (voxels).
     """
+    batches = templates.batches()
+    if len(batches) == 1 and len(batches[0][0]) == templates.n_bodies:
+        return _register_padded(templates, tree, rotations, translations, params, anchors, anchor_weight)
+    rot = rotations.copy()
+    trans = translations.copy()
+    residual = np.zeros(templates.n_bodies)
+    for ids, sub in batches:
+        sub_anchors = None if anchors is None else (anchors[0][ids], anchors[1][ids])
+        rot[ids], trans[ids], residual[ids] = _register_padded(sub, tree, rotations[ids], translations[ids],
+                                                               params, sub_anchors, anchor_weight)
+    return rot, trans, residual
+
+
+def _register_padded(templates: Templates, tree: SurfaceTree, rotations: np.ndarray, translations: np.ndarray,
+                     params: RegistrationParameters, anchors, anchor_weight: float):
+    """`register_frame` on one batch: every body padded to the largest's points."""
     n_b = templates.n_bodies
     rot = rotations.copy()
     trans = translations.copy()
