@@ -86,3 +86,10 @@ def test_processes_forked_after_queries_do_not_hang():
     done = subprocess.run([sys.executable, "-c", _FORK_AFTER_A_TEAM], capture_output=True, text=True,
                           timeout=120)
     assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-2000:]
+
+
+def test_points_that_are_not_finite_are_infinitely_far():
+    tree = SurfaceTree(np.arange(30, dtype=float).reshape(10, 3))
+    dist, idx = tree.query(np.array([[np.nan, 0.0, 0.0], [np.inf, 1.0, 1.0], [0.0, 1.0, 2.0]]))
+    assert np.isinf(dist[:2]).all() and dist[2] == 0.0
+    assert (idx >= 0).all() and (idx < 10).all() and idx[2] == 0

@@ -86,6 +86,7 @@ class SurfaceTree:
         Returns
         -------
         distances : ndarray [M] float64
+            Infinite for rows that are not finite.
         indices : ndarray [M] intp
         """
         x = np.ascontiguousarray(x, dtype=np.float64).reshape(-1, 3)
@@ -93,4 +94,11 @@ class SurfaceTree:
             return np.full(len(x), np.inf), np.zeros(len(x), np.intp)
         _one_openmp_thread()
         dist, idx = self._tree.query(x, k=1)
-        return dist, idx.astype(np.intp)
+        idx = idx.astype(np.intp)
+        # A point with no neighbour (NaN or infinite coordinates) comes back
+        # with an index past the end: infinitely far, from a valid index.
+        lost = idx >= len(self.data)
+        if lost.any():
+            dist[lost] = np.inf
+            idx[lost] = 0
+        return dist, idx
