@@ -102,6 +102,9 @@ def cluster():
 
 
 @pytest.mark.slow
+# The engine releases what it scattered when a stage ends: a failure there is
+# only reported as unraisable, so it is made an error.
+@pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")
 def test_dask_cluster_gives_the_local_result(arm, cluster, tmp_path):
     from mcubed.parallel import DaskEngine
 

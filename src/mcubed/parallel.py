@@ -250,7 +250,9 @@ class DaskEngine:
         there: every worker is a process)."""
         from distributed import KilledWorker
 
-        futures = {k: self.client.scatter(v, broadcast=True) for k, v in shared.items()}
+        # Each object as one piece (`scatter` would send a list or a dict
+        # element by element, and give back a list or dict of futures).
+        futures = {k: self.client.scatter([v], broadcast=True)[0] for k, v in shared.items()}
         window = 4 * max(1, len(self.client.scheduler_info().get("workers", {})))
         try:
             yield from _in_order(partial(self.client.submit, fn, pure=False, **futures), items, window)
