@@ -99,6 +99,9 @@ def main() -> None:
     p.add_argument("--no-robust", dest="robust", action="store_false",
                    help="judge voxels on all their views, without leaving one out")
     args = p.parse_args()
+    unknown = [s for s in args.subjects.split(",") if s and s not in SUBJECTS]
+    if unknown:
+        p.error(f"unknown subject {unknown[0]!r} (one of {', '.join(SUBJECTS)})")
     args.size = tuple(int(v) for v in args.size.lower().split("x"))
     ks = [float(k) for k in args.k.split(",")]
     for name in filter(None, args.subjects.split(",")):

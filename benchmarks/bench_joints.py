@@ -76,6 +76,9 @@ def main(argv=None) -> int:
     ap.add_argument("--cmu-step", type=int, default=4, help="use every N-th frame of the 120 fps take")
     ap.add_argument("--no-cmu", action="store_true")
     args = ap.parse_args(argv)
+    unknown = [s for s in args.subjects.split(",") if s and s not in SUBJECTS]
+    if unknown:
+        ap.error(f"unknown subject {unknown[0]!r} (one of {', '.join(SUBJECTS)})")
 
     for subject in [s for s in args.subjects.split(",") if s]:
         seq = SUBJECTS[subject](n_frames=args.frames, seed=args.seed)

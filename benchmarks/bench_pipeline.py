@@ -115,6 +115,9 @@ def main(argv=None) -> int:
                          "with several, a line of totals per subject and grid follows")
     ap.add_argument("--json", help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
+    unknown = [s for s in args.subjects.split(",") if s not in SUBJECTS]
+    if unknown:
+        ap.error(f"unknown subject {unknown[0]!r} (one of {', '.join(SUBJECTS)})")
     rows = []
     print(PAPER_TABLE_1)
     seeds = [int(v) for v in args.seeds.split(",")]

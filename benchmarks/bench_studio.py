@@ -204,7 +204,8 @@ def run_studio(args, studio_arg: Path | None):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--subject", default=None, help="cmu (default with ../shared/data) or a built-in subject")
+    ap.add_argument("--subject", default=None, choices=["cmu", *SUBJECTS],
+                    help="cmu (default with ../shared/data) or a built-in subject")
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--cameras", type=int, default=8)
     ap.add_argument("--size", default="640x480")
