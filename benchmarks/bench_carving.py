@@ -29,12 +29,14 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
 from scipy import ndimage
 
+from mcubed.cli.options import subject_list
 from mcubed.studio.cameras import read_cameras_json
 from mcubed.studio.render import model_subject, render_studio
 from mcubed.studio.space_carving import estimate_noise, mask_hull, space_carve
@@ -94,17 +96,14 @@ def main() -> None:
     p.add_argument("--size", default="640x480")
     p.add_argument("--cameras", type=int, default=8)
     p.add_argument("--k", default="2,2.5,3")
-    p.add_argument("--subjects", default="human,quadruped,robot_arm")
+    p.add_argument("--subjects", type=partial(subject_list, allow_empty=True), default="human,quadruped,robot_arm")
     p.add_argument("--cmu", action="store_true")
     p.add_argument("--no-robust", dest="robust", action="store_false",
                    help="judge voxels on all their views, without leaving one out")
     args = p.parse_args()
-    unknown = [s for s in args.subjects.split(",") if s and s not in SUBJECTS]
-    if unknown:
-        p.error(f"unknown subject {unknown[0]!r} (one of {', '.join(SUBJECTS)})")
     args.size = tuple(int(v) for v in args.size.lower().split("x"))
     ks = [float(k) for k in args.k.split(",")]
-    for name in filter(None, args.subjects.split(",")):
+    for name in args.subjects:
         # Frames spread over the default 90-frame motion.
         seq = SUBJECTS[name](n_frames=90)
         idx = np.linspace(10, 80, args.frames).astype(int)

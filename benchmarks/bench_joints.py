@@ -24,9 +24,11 @@ from __future__ import annotations
 import argparse
 import time
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 from mcubed.bvh import read_bvh
+from mcubed.cli.options import subject_list
 from mcubed.evaluate import evaluate
 from mcubed.export import motion_arrays
 from mcubed.pipeline import Parameters, run
@@ -67,7 +69,7 @@ def compare(name: str, occ, grid, gt) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--subjects", default="human", help="comma-separated built-in subjects")
+    ap.add_argument("--subjects", type=partial(subject_list, allow_empty=True), default="human", help="comma-separated built-in subjects")
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--frames", type=int, default=90)
     ap.add_argument("--seed", type=int, default=0)
@@ -76,11 +78,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cmu-step", type=int, default=4, help="use every N-th frame of the 120 fps take")
     ap.add_argument("--no-cmu", action="store_true")
     args = ap.parse_args(argv)
-    unknown = [s for s in args.subjects.split(",") if s and s not in SUBJECTS]
-    if unknown:
-        ap.error(f"unknown subject {unknown[0]!r} (one of {', '.join(SUBJECTS)})")
 
-    for subject in [s for s in args.subjects.split(",") if s]:
+    for subject in args.subjects:
         seq = SUBJECTS[subject](n_frames=args.frames, seed=args.seed)
         occ, grid, gt = render_sequence(seq, resolution=args.resolution)
         compare(f"{subject} at {args.resolution}³, seed {args.seed}", occ, grid, gt)

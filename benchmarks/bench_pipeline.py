@@ -25,6 +25,7 @@ import time
 
 import numpy as np
 
+from mcubed.cli.options import subject_list
 from mcubed.evaluate import evaluate, headline_figures
 from mcubed.export import motion_arrays
 from mcubed.pipeline import Parameters, run
@@ -106,7 +107,8 @@ def print_summary(rows: list[dict]) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--subjects", default=",".join(SUBJECTS), help="comma-separated subject names")
+    ap.add_argument("--subjects", type=subject_list, default=",".join(SUBJECTS),
+                    help="comma-separated subject names")
     ap.add_argument("--resolutions", default="64,128,256", help="comma-separated grid sizes")
     ap.add_argument("--frames", type=int, default=90)
     ap.add_argument("--repeat", type=int, default=3, help="runs per case; the median time is reported")
@@ -115,13 +117,10 @@ def main(argv=None) -> int:
                          "with several, a line of totals per subject and grid follows")
     ap.add_argument("--json", help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
-    unknown = [s for s in args.subjects.split(",") if s not in SUBJECTS]
-    if unknown:
-        ap.error(f"unknown subject {unknown[0]!r} (one of {', '.join(SUBJECTS)})")
     rows = []
     print(PAPER_TABLE_1)
     seeds = [int(v) for v in args.seeds.split(",")]
-    for subject in args.subjects.split(","):
+    for subject in args.subjects:
         for res in (int(r) for r in args.resolutions.split(",")):
             group = []
             for seed in seeds:

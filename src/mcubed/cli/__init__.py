@@ -47,7 +47,7 @@ from .options import (
     _one_line,
     _Parser,
     _positive,
-    _subject_list,
+    subject_list,
     parameters_from_args,
 )
 from .report import _add_report_commands, _add_report_flag
@@ -199,7 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--out", "-o", metavar="DIR", default=os.path.join("out", "demo"),
                       help="output folder (default: out/demo)")
-    demo.add_argument("--subjects", type=_subject_list, metavar="LIST",
+    demo.add_argument("--subjects", type=subject_list, metavar="LIST",
                       default=list(DEMO_DEFAULT_SUBJECTS),
                       help="comma-separated subjects (default: human,robot_arm,quadruped)")
     demo.add_argument("--resolution", type=_int_at_least(16, 512), metavar="N",

@@ -75,11 +75,13 @@ def _int_at_least(low: int, high: int | None = None) -> Callable[[str], int]:
     return parse
 
 
-def _subject_list(text: str) -> list[str]:
+def subject_list(text: str, allow_empty: bool = False) -> list[str]:
+    """Argument type: comma-separated built-in subject names (the CLI's and the
+    benchmarks'; ``allow_empty`` for those that can run other data instead)."""
     from ..synth.subjects import SUBJECTS
 
     names = [s.strip() for s in text.split(",") if s.strip()]
-    if not names:
+    if not names and not allow_empty:
         raise argparse.ArgumentTypeError("give at least one subject")
     unknown = [s for s in names if s not in SUBJECTS]
     if unknown:
