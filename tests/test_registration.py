@@ -19,14 +19,6 @@ from mcubed.registration import (
 from mcubed.surface import frame_voxels
 
 
-def _target(points: np.ndarray) -> SurfaceTree:
-    return SurfaceTree(points)
-
-
-def _targets(points: list[np.ndarray]) -> FrameSurfaces:
-    return FrameSurfaces(points)
-
-
 SHAPE = (72, 72, 72)
 CENTRE = np.array([36.0, 36.0, 36.0])
 
@@ -75,7 +67,7 @@ def one_body():
 def _register(tpl, rot, trans, r0, t0, iterations=25):
     moved = frame_voxels(_voxelise([(rot, trans, (0, 0, 0))]))
     target = moved.occupied[moved.surface].astype(float)
-    r, t, residual = register_frame(tpl, _target(target), r0[None], t0[None],
+    r, t, residual = register_frame(tpl, SurfaceTree(target), r0[None], t0[None],
                                     RegistrationParameters(iterations=iterations))
     return r[0], t[0], residual[0]
 
@@ -126,7 +118,7 @@ def test_identity_is_kept_on_the_reference_frame():
     reference = _voxelise([(np.eye(3), np.zeros(3), (0, 0, 0))])
     tpl, pts = _templates(reference, lambda p: np.zeros(len(p), int))
     fv = frame_voxels(reference)
-    r, t, residual = register_frame(tpl, _target(fv.occupied[fv.surface].astype(float)), np.eye(3)[None],
+    r, t, residual = register_frame(tpl, SurfaceTree(fv.occupied[fv.surface].astype(float)), np.eye(3)[None],
                                     np.zeros((1, 3)), RegistrationParameters(iterations=10))
     assert _point_error(r[0], t[0], np.eye(3), np.zeros(3), pts) < 0.05
     assert residual[0] < 0.05
@@ -157,7 +149,7 @@ def test_two_bodies_in_one_frame_and_a_sequence():
         targets.append(fv.occupied[fv.surface].astype(float))
     # Start every frame from the previous frame's true pose (a lagging prediction).
     start = BodyMotion(np.concatenate([truth_r[:1], truth_r[:-1]]), np.concatenate([truth_t[:1], truth_t[:-1]]))
-    motion, residuals = register_sequence(tpl, _targets(targets), start, RegistrationParameters(iterations=20))
+    motion, residuals = register_sequence(tpl, FrameSurfaces(targets), start, RegistrationParameters(iterations=20))
     assert motion.rotations[0] == pytest.approx(truth_r[0])  # the reference frame is untouched
     lab = labels_of(pts)
     for k in range(1, 4):

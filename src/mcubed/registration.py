@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+
 from .bodies import BodyMotion
 from .neighbours import SurfaceTree
 from .parallel import Threads
@@ -255,7 +256,7 @@ def register_frame(
         RMS point-to-plane distance of the kept correspondences (voxels).
     """
     batches = templates.batches()
-    if len(batches) == 1 and len(batches[0][0]) == templates.n_bodies:
+    if len(batches) == 1 and batches[0][1] is templates:
         return _register_padded(templates, tree, rotations, translations, params, anchors, anchor_weight)
     rot = rotations.copy()
     trans = translations.copy()
