@@ -3,11 +3,12 @@
 Registration, the search for missed bodies, the merge tests and the tracking of
 fast bodies all ask one question many times over: for each of a few thousand
 points, which of a frame's surface voxels is nearest, and how far is it. A
-k-d tree per frame answers it; `pykdtree`'s builds in about a third of the time
-of SciPy's `cKDTree` and answers these queries about 1.5 times as fast (both
-exact; measured on the built-in quadruped's registration: 1.26 against 2.00 ms
-per frame of queries, 0.20 against 0.51 ms per build), and it releases the GIL
-while it searches, so frames are registered in parallel on threads.
+k-d tree per frame answers it; `pykdtree`'s builds in 0.4 and answers these
+queries in about half the time of SciPy's `cKDTree` (both exact;
+`benchmarks/bench_neighbours.py` on the built-in quadruped's first
+registration: 0.21 against 0.56 ms per frame of builds, 3.71 against 7.88 of
+queries), and it releases the GIL while it searches, so frames are registered
+in parallel on threads.
 
 pykdtree parallelises its queries with OpenMP. mcubed's parallelism is one task
 per frame on its own workers (`mcubed.parallel`), so every thread that builds
