@@ -157,7 +157,7 @@ def register_articulated(templates: Templates, surfaces: FrameSurfaces, motion: 
     rot = motion.rotations.copy()
     trans = motion.translations.copy()
     frames = [t for t in range(motion.n_frames) if t != reference]
-    done = engine.map(articulate_frame, frames, templates=templates, surfaces=surfaces,
+    done = engine.map(articulate_frame, frames, gil_bound=True, templates=templates, surfaces=surfaces,
                       rotations=motion.rotations, translations=motion.translations, parents=parents,
                       levels=tree_levels(parents), joints=joints, params=params, icp=icp)
     for t, (r, tr) in zip(frames, progress(done, "articulation", show, len(frames))):

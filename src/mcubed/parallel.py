@@ -95,9 +95,11 @@ class Threads:
     """Per-frame tasks on a pool of threads in this process (the default engine).
 
     Tasks marked ``gil_bound`` (many small NumPy calls, which hold the GIL
-    between them: labelling) go to forked processes instead where the platform
-    has them (`Processes`): with 2 workers, labelling runs 1.65× faster than
-    serially that way against 1.23× on threads (benchmarks/bench_workers.py).
+    between them: labelling, the articulated registration) go to forked
+    processes instead where the platform has them (`Processes`): with 2
+    workers, the quadruped's labelling ran 1.71× faster than serially that way
+    against 1.07× on threads, its articulated registration 1.26× against 0.78×
+    (``benchmarks/bench_workers.py --subject quadruped``, ``--engine plain-threads``).
 
     Parameters
     ----------
@@ -150,12 +152,12 @@ def _quiet_worker() -> None:
 class Processes:
     """Per-frame tasks on forked worker processes.
 
-    Stages whose NumPy work is many small calls (labelling) hold the GIL too
-    long for threads to scale; processes do not share it. The workers are
-    forked when a stage starts, so they inherit its shared objects (the volume
-    sequence, the templates) without copying or pickling them; only frame
-    indices go out and per-frame results come back. Needs the ``fork`` start
-    method (Linux, macOS); elsewhere `Threads` is used.
+    Stages whose NumPy work is many small calls (labelling, the articulated
+    registration) hold the GIL too long for threads to scale; processes do not
+    share it. The workers are forked when a stage starts, so they inherit its
+    shared objects (the volume sequence, the templates) without copying or
+    pickling them; only frame indices go out and per-frame results come back.
+    Needs the ``fork`` start method (Linux, macOS); elsewhere `Threads` is used.
 
     Parameters
     ----------
