@@ -1,18 +1,27 @@
 """Throughput of the per-frame stages with 1 and with N workers.
 
-Runs the pipeline once on the built-in human (to get the bodies, poses and
-reference labels), then times the three per-frame stages on their own, serially
-and with ``--workers`` workers (threads, which hand labelling to forked
-processes, or ``--engine processes`` for all three), serial and parallel runs
-alternating, ``--repeat`` rounds:
+Runs the pipeline once on a built-in subject (to get the bodies, poses and
+reference labels), then times its per-frame stages on their own, serially
+and with ``--workers`` workers, serial and parallel runs alternating,
+``--repeat`` rounds:
 
 * surface: reading each frame and taking its weighted voxel sample;
-* registration: the final ICP of every body in every frame;
+* registration: the first ICP of every body in every frame (from the
+  ellipsoids' poses, full iterations);
+* re-registration: the final ICP, after the bodies were corrected;
+* articulation: the bodies registered again with their joints held (only
+  where the subject has bodies to re-register, e.g. the quadruped);
 * labelling: a body for every occupied voxel of every frame.
+
+The engines (``--engine``): ``threads``, the default, which hands the stages
+marked GIL-bound (registration, articulation, labelling) to forked processes;
+``processes`` for every stage; ``plain-threads``, threads for every stage (what
+the GIL-bound stages would get without the hand-over).
 
 Usage::
 
-    python benchmarks/bench_workers.py [--resolution 128] [--frames 90] [--workers 2] [--repeat 7]
+    python benchmarks/bench_workers.py [--subject human] [--resolution 128] [--frames 90] [--workers 2]
+    python benchmarks/bench_workers.py --subject quadruped --engine plain-threads
     python benchmarks/bench_workers.py --machine     # what the cores give, without mcubed
 
 The results of the stages do not depend on the number of workers (checked here).
@@ -39,6 +48,13 @@ from mcubed.parallel import Processes, Threads
 from mcubed.synth.render import render_sequence
 from mcubed.synth.subjects import SUBJECTS
 from mcubed.volumes import VolumeSequence
+
+
+class _PlainThreads(Threads):
+    """Threads for every stage, GIL-bound or not."""
+
+    def map(self, fn, items, gil_bound=False, **shared):
+        return super().map(fn, items, **shared)
 
 
 def _timed(fn) -> tuple[float, object]:
@@ -93,8 +109,9 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=90)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=7)
-    ap.add_argument("--engine", choices=("threads", "processes"), default="threads",
-                    help="what runs the per-frame tasks (mcubed.parallel)")
+    ap.add_argument("--engine", choices=("threads", "processes", "plain-threads"), default="threads",
+                    help="what runs the per-frame tasks (mcubed.parallel; plain-threads: no "
+                         "hand-over of GIL-bound stages to processes)")
     ap.add_argument("--machine", action="store_true",
                     help="measure what the cores give for the stages' kinds of work, without mcubed")
     args = ap.parse_args(argv)
@@ -103,32 +120,44 @@ def main(argv=None) -> int:
 
     occ, grid, _ = render_sequence(SUBJECTS[args.subject](n_frames=args.frames), resolution=args.resolution)
     volumes = VolumeSequence.from_array(occ, grid, source=args.subject)
-    captured = {}
-    real_register, real_label = pipeline.register_sequence, pipeline.label_voxels
+    captured: dict[str, list] = {"register": [], "articulate": [], "label": []}
+    real = {name: getattr(pipeline, name) for name in ("register_sequence", "register_articulated",
+                                                         "label_voxels")}
 
-    def register(*a, **k):
-        captured["register"] = (a, k)
-        return real_register(*a, **k)
+    def capturing(name: str, key: str):
+        def call(*a, **k):
+            captured[key].append((a, k))
+            return real[name](*a, **k)
+        return call
 
-    def label(*a, **k):
-        captured["label"] = a
-        return real_label(*a, **k)
-
-    pipeline.register_sequence, pipeline.label_voxels = register, label
+    for name, key in (("register_sequence", "register"), ("register_articulated", "articulate"),
+                      ("label_voxels", "label")):
+        setattr(pipeline, name, capturing(name, key))
     try:
         pipeline.run(volumes)
     finally:
-        pipeline.register_sequence, pipeline.label_voxels = real_register, real_label
+        for name, fn in real.items():
+            setattr(pipeline, name, fn)
     working = pipeline.working_volumes(volumes, pipeline.Parameters().max_extent)
-    reg_args, reg_kwargs = captured["register"]
-    engine = Processes if args.engine == "processes" else Threads
-    lab_args = captured["label"]
+    engine = {"threads": Threads, "processes": Processes, "plain-threads": _PlainThreads}[args.engine]
 
+    def registration(call):
+        a, k = call
+        return lambda w: real["register_sequence"](*a, **{**k, "engine": engine(w)})[0].rotations
+
+    lab_args = captured["label"][0][0]
     stages = {
         "surface": lambda w: pipeline.sample_sequence(working, pipeline._Timer(), False, engine(w))[0].points,
-        "registration": lambda w: real_register(*reg_args, **{**reg_kwargs, "engine": engine(w)})[0].rotations,
-        "labelling": lambda w: real_label(*lab_args[:4], engine(w))[0],
+        "registration": registration(captured["register"][0]),
+        "re-registration": registration(captured["register"][-1]),
     }
+    art_args, art_kwargs = captured["articulate"][0] if captured["articulate"] else (None, None)
+    # A subject whose joints agree already has no bodies to re-register: the
+    # stage hands back the motion it was given.
+    if art_args is not None and real["register_articulated"](*art_args, **art_kwargs) is not art_args[2]:
+        stages["articulation"] = lambda w: real["register_articulated"](
+            *art_args, **{**art_kwargs, "engine": engine(w)}).rotations
+    stages["labelling"] = lambda w: real["label_voxels"](*lab_args[:4], engine(w))[0]
     print(f"{args.subject} at {args.resolution}³, {args.frames} frames; ms per frame, 1 worker against "
           f"{args.workers} {args.engine}, runs alternated; medians of {args.repeat}")
     # Serial and parallel runs alternate, all stages in each round, and the
@@ -147,11 +176,11 @@ def main(argv=None) -> int:
     ms = 1000.0 / args.frames
     for name, (one, many) in times.items():
         ratio = np.median(np.array(one) / np.array(many))
-        print(f"  {name:12s} {ms * np.median(one):6.2f} -> {ms * np.median(many):6.2f}  "
+        print(f"  {name:15s} {ms * np.median(one):6.2f} -> {ms * np.median(many):6.2f}  "
               f"speed-up {ratio:4.2f}x  identical results: {same[name]}")
     total_1 = np.sum([t[0] for t in times.values()], axis=0)
     total_n = np.sum([t[1] for t in times.values()], axis=0)
-    print(f"  {'all three':12s} {ms * np.median(total_1):6.2f} -> {ms * np.median(total_n):6.2f}  "
+    print(f"  {'all':15s} {ms * np.median(total_1):6.2f} -> {ms * np.median(total_n):6.2f}  "
           f"speed-up {np.median(total_1 / total_n):4.2f}x")
     return 0
 
