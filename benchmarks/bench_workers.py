@@ -14,7 +14,7 @@ and with ``--workers`` workers, serial and parallel runs alternating,
 * labelling: a body for every occupied voxel of every frame.
 
 The engines (``--engine``): ``threads``, the default, which hands the stages
-marked GIL-bound (registration, articulation, labelling) to forked processes;
+marked GIL-bound (articulation, labelling) to forked processes;
 ``processes`` for every stage; ``plain-threads``, threads for every stage (what
 the GIL-bound stages would get without the hand-over).
 
@@ -126,8 +126,9 @@ def main(argv=None) -> int:
 
     def capturing(name: str, key: str):
         def call(*a, **k):
-            captured[key].append((a, k))
-            return real[name](*a, **k)
+            out = real[name](*a, **k)
+            captured[key].append((a, k, out))
+            return out
         return call
 
     for name, key in (("register_sequence", "register"), ("register_articulated", "articulate"),
@@ -142,7 +143,7 @@ def main(argv=None) -> int:
     engine = {"threads": Threads, "processes": Processes, "plain-threads": _PlainThreads}[args.engine]
 
     def registration(call):
-        a, k = call
+        a, k, _ = call
         return lambda w: real["register_sequence"](*a, **{**k, "engine": engine(w)})[0].rotations
 
     lab_args = captured["label"][0][0]
@@ -151,10 +152,10 @@ def main(argv=None) -> int:
         "registration": registration(captured["register"][0]),
         "re-registration": registration(captured["register"][-1]),
     }
-    art_args, art_kwargs = captured["articulate"][0] if captured["articulate"] else (None, None)
     # A subject whose joints agree already has no bodies to re-register: the
-    # stage hands back the motion it was given.
-    if art_args is not None and real["register_articulated"](*art_args, **art_kwargs) is not art_args[2]:
+    # stage handed back the motion it was given, and is not timed.
+    art_args, art_kwargs, out = captured["articulate"][0] if captured["articulate"] else (None, None, None)
+    if art_args is not None and out is not art_args[2]:
         stages["articulation"] = lambda w: real["register_articulated"](
             *art_args, **{**art_kwargs, "engine": engine(w)}).rotations
     stages["labelling"] = lambda w: real["label_voxels"](*lab_args[:4], engine(w))[0]
