@@ -25,9 +25,9 @@ import time
 
 import numpy as np
 from scipy.spatial import cKDTree
+from stage_calls import run_capturing
 from threadpoolctl import threadpool_limits
 
-from mcubed import pipeline
 from mcubed.neighbours import SurfaceTree
 from mcubed.registration import _register_padded, register_frame
 from mcubed.synth.render import render_sequence
@@ -37,20 +37,9 @@ from mcubed.volumes import VolumeSequence
 
 def _first_registration(subject: str, resolution: int, frames: int):
     occ, grid, _ = render_sequence(SUBJECTS[subject](n_frames=frames), resolution=resolution)
-    captured = []
-    real = pipeline.register_sequence
-
-    def keep_first(templates, surfaces, motion, reg, **kw):
-        if not captured:
-            captured.append((templates, surfaces, motion, reg))
-        return real(templates, surfaces, motion, reg, **kw)
-
-    pipeline.register_sequence = keep_first
-    try:
-        pipeline.run(VolumeSequence.from_array(occ, grid, source=subject))
-    finally:
-        pipeline.register_sequence = real
-    return captured[0]
+    calls = run_capturing(VolumeSequence.from_array(occ, grid, source=subject), ("register_sequence",))
+    args, _, _ = calls["register_sequence"][0]
+    return args[:4]  # templates, surfaces, motion, parameters
 
 
 def main(argv=None) -> int:

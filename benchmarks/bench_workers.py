@@ -40,6 +40,7 @@ import multiprocessing
 import time
 
 import numpy as np
+from stage_calls import run_capturing
 from threadpoolctl import threadpool_limits
 
 from mcubed import pipeline
@@ -120,25 +121,8 @@ def main(argv=None) -> int:
 
     occ, grid, _ = render_sequence(SUBJECTS[args.subject](n_frames=args.frames), resolution=args.resolution)
     volumes = VolumeSequence.from_array(occ, grid, source=args.subject)
-    captured: dict[str, list] = {"register": [], "articulate": [], "label": []}
-    real = {name: getattr(pipeline, name) for name in ("register_sequence", "register_articulated",
-                                                         "label_voxels")}
-
-    def capturing(name: str, key: str):
-        def call(*a, **k):
-            out = real[name](*a, **k)
-            captured[key].append((a, k, out))
-            return out
-        return call
-
-    for name, key in (("register_sequence", "register"), ("register_articulated", "articulate"),
-                      ("label_voxels", "label")):
-        setattr(pipeline, name, capturing(name, key))
-    try:
-        pipeline.run(volumes)
-    finally:
-        for name, fn in real.items():
-            setattr(pipeline, name, fn)
+    captured = run_capturing(volumes, ("register_sequence", "register_articulated", "label_voxels"))
+    real = {name: getattr(pipeline, name) for name in captured}
     working = pipeline.working_volumes(volumes, pipeline.Parameters().max_extent)
     engine = {"threads": Threads, "processes": Processes, "plain-threads": _PlainThreads}[args.engine]
 
@@ -146,15 +130,16 @@ def main(argv=None) -> int:
         a, k, _ = call
         return lambda w: real["register_sequence"](*a, **{**k, "engine": engine(w)})[0].rotations
 
-    lab_args = captured["label"][0][0]
+    lab_args = captured["label_voxels"][0][0]
     stages = {
         "surface": lambda w: pipeline.sample_sequence(working, pipeline._Timer(), False, engine(w))[0].points,
-        "registration": registration(captured["register"][0]),
-        "re-registration": registration(captured["register"][-1]),
+        "registration": registration(captured["register_sequence"][0]),
+        "re-registration": registration(captured["register_sequence"][-1]),
     }
     # A subject whose joints agree already has no bodies to re-register: the
     # stage handed back the motion it was given, and is not timed.
-    art_args, art_kwargs, out = captured["articulate"][0] if captured["articulate"] else (None, None, None)
+    articulated = captured["register_articulated"]
+    art_args, art_kwargs, out = articulated[0] if articulated else (None, None, None)
     if art_args is not None and out is not art_args[2]:
         stages["articulation"] = lambda w: real["register_articulated"](
             *art_args, **{**art_kwargs, "engine": engine(w)}).rotations
