@@ -7,7 +7,8 @@ and with ``--workers`` workers, serial and parallel runs alternating,
 
 * surface: reading each frame and taking its weighted voxel sample;
 * registration: the first ICP of every body in every frame (from the
-  ellipsoids' poses, full iterations);
+  ellipsoids' poses, full iterations), with its repair sweeps, which run
+  serially after it (their share of the serial time is printed);
 * re-registration: the final ICP, after the bodies were corrected;
 * articulation: the bodies registered again with their joints held (only
   where the subject has bodies to re-register, e.g. the quadruped);
@@ -43,7 +44,7 @@ import numpy as np
 from stage_calls import run_capturing
 from threadpoolctl import threadpool_limits
 
-from mcubed import pipeline
+from mcubed import pipeline, registration
 from mcubed.neighbours import SurfaceTree
 from mcubed.parallel import Processes, Threads
 from mcubed.synth.render import render_sequence
@@ -56,6 +57,29 @@ class _PlainThreads(Threads):
 
     def map(self, fn, items, gil_bound=False, **shared):
         return super().map(fn, items, **shared)
+
+
+class _SerialPart:
+    """Time spent in the registration's repair sweeps (`registration._repair`),
+    which run serially after the frames are registered: the part of a
+    registration stage that no number of workers speeds up."""
+
+    def __init__(self):
+        self.seconds = 0.0
+        self._real = registration._repair
+
+    def __enter__(self) -> "_SerialPart":
+        def timed(*a, **k):
+            start = time.perf_counter()
+            try:
+                return self._real(*a, **k)
+            finally:
+                self.seconds += time.perf_counter() - start
+        registration._repair = timed
+        return self
+
+    def __exit__(self, *exc) -> None:
+        registration._repair = self._real
 
 
 def _timed(fn) -> tuple[float, object]:
@@ -150,10 +174,13 @@ def main(argv=None) -> int:
     # speed-ups are medians of each round's ratios: this shared machine's speed
     # drifts between runs more than the stages differ.
     times = {name: ([], []) for name in stages}
+    serial = {name: [] for name in stages}
     same = dict.fromkeys(stages, True)
     for _ in range(args.repeat):
         for name, stage in stages.items():
-            t1, out1 = _timed(lambda: stage(1))
+            with _SerialPart() as part:
+                t1, out1 = _timed(lambda: stage(1))
+            serial[name].append(part.seconds)
             tn, outn = _timed(lambda: stage(args.workers))
             times[name][0].append(t1)
             times[name][1].append(tn)
@@ -162,8 +189,10 @@ def main(argv=None) -> int:
     ms = 1000.0 / args.frames
     for name, (one, many) in times.items():
         ratio = np.median(np.array(one) / np.array(many))
+        part = np.median(serial[name])
+        note = f"  (serial repair sweeps {ms * part:.2f} of the 1-worker time)" if part > 0 else ""
         print(f"  {name:15s} {ms * np.median(one):6.2f} -> {ms * np.median(many):6.2f}  "
-              f"speed-up {ratio:4.2f}x  identical results: {same[name]}")
+              f"speed-up {ratio:4.2f}x  identical results: {same[name]}{note}")
     total_1 = np.sum([t[0] for t in times.values()], axis=0)
     total_n = np.sum([t[1] for t in times.values()], axis=0)
     print(f"  {'all':15s} {ms * np.median(total_1):6.2f} -> {ms * np.median(total_n):6.2f}  "
