@@ -15,14 +15,16 @@ and with ``--workers`` workers, serial and parallel runs alternating,
 * labelling: a body for every occupied voxel of every frame.
 
 The engines (``--engine``): ``threads``, the default, which hands the stages
-marked GIL-bound (articulation, labelling) to forked processes;
+marked GIL-bound (registration, articulation, labelling) to forked processes;
 ``processes`` for every stage; ``plain-threads``, threads for every stage (what
-the GIL-bound stages would get without the hand-over).
+the GIL-bound stages would get without the hand-over). Several engines,
+comma-separated, run in the same rounds, each against the same serial run.
 
 Usage::
 
     python benchmarks/bench_workers.py [--subject human] [--resolution 128] [--frames 90] [--workers 2]
     python benchmarks/bench_workers.py --subject quadruped --engine plain-threads
+    python benchmarks/bench_workers.py --engine threads,plain-threads   # engines in the same rounds
     python benchmarks/bench_workers.py --machine     # what the cores give, without mcubed
 
 The results of the stages do not depend on the number of workers (checked here).
@@ -127,6 +129,9 @@ def machine(workers: int, repeat: int) -> int:
     return 0
 
 
+ENGINES = {"threads": Threads, "processes": Processes, "plain-threads": _PlainThreads}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--subject", default="human", choices=sorted(SUBJECTS))
@@ -134,29 +139,33 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=90)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=7)
-    ap.add_argument("--engine", choices=("threads", "processes", "plain-threads"), default="threads",
-                    help="what runs the per-frame tasks (mcubed.parallel; plain-threads: no "
-                         "hand-over of GIL-bound stages to processes)")
+    ap.add_argument("--engine", default="threads",
+                    help="what runs the per-frame tasks: threads, processes or plain-threads "
+                         "(mcubed.parallel; plain-threads: no hand-over of GIL-bound stages to "
+                         "processes); several, comma-separated, are compared in the same rounds")
     ap.add_argument("--machine", action="store_true",
                     help="measure what the cores give for the stages' kinds of work, without mcubed")
     args = ap.parse_args(argv)
     if args.machine:
         return machine(args.workers, args.repeat)
+    names = args.engine.split(",")
+    unknown = [n for n in names if n not in ENGINES]
+    if unknown:
+        ap.error(f"unknown engine {unknown[0]!r} (choose from {', '.join(ENGINES)})")
 
     occ, grid, _ = render_sequence(SUBJECTS[args.subject](n_frames=args.frames), resolution=args.resolution)
     volumes = VolumeSequence.from_array(occ, grid, source=args.subject)
     captured = run_capturing(volumes, ("register_sequence", "register_articulated", "label_voxels"))
     real = {name: getattr(pipeline, name) for name in captured}
     working = pipeline.working_volumes(volumes, pipeline.Parameters().max_extent)
-    engine = {"threads": Threads, "processes": Processes, "plain-threads": _PlainThreads}[args.engine]
 
     def registration(call):
         a, k, _ = call
-        return lambda w: real["register_sequence"](*a, **{**k, "engine": engine(w)})[0].rotations
+        return lambda e: real["register_sequence"](*a, **{**k, "engine": e})[0].rotations
 
     lab_args = captured["label_voxels"][0][0]
     stages = {
-        "surface": lambda w: pipeline.sample_sequence(working, pipeline._Timer(), False, engine(w))[0].points,
+        "surface": lambda e: pipeline.sample_sequence(working, pipeline._Timer(), False, e)[0].points,
         "registration": registration(captured["register_sequence"][0]),
         "re-registration": registration(captured["register_sequence"][-1]),
     }
@@ -165,38 +174,43 @@ def main(argv=None) -> int:
     articulated = captured["register_articulated"]
     art_args, art_kwargs, out = articulated[0] if articulated else (None, None, None)
     if art_args is not None and out is not art_args[2]:
-        stages["articulation"] = lambda w: real["register_articulated"](
-            *art_args, **{**art_kwargs, "engine": engine(w)}).rotations
-    stages["labelling"] = lambda w: real["label_voxels"](*lab_args[:4], engine(w))[0]
+        stages["articulation"] = lambda e: real["register_articulated"](
+            *art_args, **{**art_kwargs, "engine": e}).rotations
+    stages["labelling"] = lambda e: real["label_voxels"](*lab_args[:4], e)[0]
     print(f"{args.subject} at {args.resolution}³, {args.frames} frames; ms per frame, 1 worker against "
-          f"{args.workers} {args.engine}, runs alternated; medians of {args.repeat}")
+          f"{args.workers} ({', '.join(names)}), runs alternated; medians of {args.repeat}")
     # Serial and parallel runs alternate, all stages in each round, and the
     # speed-ups are medians of each round's ratios: this shared machine's speed
-    # drifts between runs more than the stages differ.
-    times = {name: ([], []) for name in stages}
-    serial = {name: [] for name in stages}
-    same = dict.fromkeys(stages, True)
+    # drifts between runs more than the stages (or the engines) differ.
+    one = {stage: [] for stage in stages}
+    many = {(engine, stage): [] for engine in names for stage in stages}
+    serial = {stage: [] for stage in stages}
+    same = dict.fromkeys(many, True)
     for _ in range(args.repeat):
-        for name, stage in stages.items():
+        for stage, run_stage in stages.items():
             with _SerialPart() as part:
-                t1, out1 = _timed(lambda: stage(1))
-            serial[name].append(part.seconds)
-            tn, outn = _timed(lambda: stage(args.workers))
-            times[name][0].append(t1)
-            times[name][1].append(tn)
-            same[name] &= (all(np.array_equal(a, b) for a, b in zip(out1, outn)) if isinstance(out1, list)
-                           else bool(np.array_equal(out1, outn)))
+                t1, out1 = _timed(lambda: run_stage(Threads(1)))
+            serial[stage].append(part.seconds)
+            one[stage].append(t1)
+            for engine in names:
+                tn, outn = _timed(lambda: run_stage(ENGINES[engine](args.workers)))
+                many[engine, stage].append(tn)
+                same[engine, stage] &= (all(np.array_equal(a, b) for a, b in zip(out1, outn))
+                                        if isinstance(out1, list) else bool(np.array_equal(out1, outn)))
     ms = 1000.0 / args.frames
-    for name, (one, many) in times.items():
-        ratio = np.median(np.array(one) / np.array(many))
-        part = np.median(serial[name])
-        note = f"  (serial repair sweeps {ms * part:.2f} of the 1-worker time)" if part > 0 else ""
-        print(f"  {name:15s} {ms * np.median(one):6.2f} -> {ms * np.median(many):6.2f}  "
-              f"speed-up {ratio:4.2f}x  identical results: {same[name]}{note}")
-    total_1 = np.sum([t[0] for t in times.values()], axis=0)
-    total_n = np.sum([t[1] for t in times.values()], axis=0)
-    print(f"  {'all':15s} {ms * np.median(total_1):6.2f} -> {ms * np.median(total_n):6.2f}  "
-          f"speed-up {np.median(total_1 / total_n):4.2f}x")
+    total_1 = np.sum(list(one.values()), axis=0)
+    for engine in names:
+        if len(names) > 1:
+            print(f" {engine}:")
+        for stage in stages:
+            t1, tn = np.array(one[stage]), np.array(many[engine, stage])
+            part = np.median(serial[stage])
+            note = f"  (serial repair sweeps {ms * part:.2f} of the 1-worker time)" if part > 0 else ""
+            print(f"  {stage:15s} {ms * np.median(t1):6.2f} -> {ms * np.median(tn):6.2f}  "
+                  f"speed-up {np.median(t1 / tn):4.2f}x  identical results: {same[engine, stage]}{note}")
+        total_n = np.sum([many[engine, stage] for stage in stages], axis=0)
+        print(f"  {'all':15s} {ms * np.median(total_1):6.2f} -> {ms * np.median(total_n):6.2f}  "
+              f"speed-up {np.median(total_1 / total_n):4.2f}x")
     return 0
 
 

@@ -9,12 +9,15 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import threading
+import time
 
 import numpy as np
 import pytest
 
 from mcubed.cli import main
+from mcubed.errors import InputError
 from mcubed.export import motion_arrays
 from mcubed.parallel import EngineError, Processes, Threads
 from mcubed.pipeline import Parameters, run
@@ -65,6 +68,17 @@ def _exit_worker(item):
     os._exit(1)
 
 
+_CALLER = os.getpid()
+
+
+def _exit_forked_worker(item):
+    # A forked worker dies (the calling process works too, and must survive).
+    if os.getpid() != _CALLER:
+        os._exit(1)
+    time.sleep(0.05)  # leaves the workers frames to take
+    return item
+
+
 needs_fork = pytest.mark.skipif(not Processes.available(), reason="needs the fork start method")
 
 
@@ -80,11 +94,46 @@ def test_processes_pass_shared_objects_and_errors():
     with pytest.raises(ValueError, match="item 2"):
         list(Processes(2).map(_fail_on_two, range(4)))
     with pytest.raises(EngineError, match="worker process died"):
-        list(Processes(2).map(_exit_worker, range(3)))
+        list(Processes(2).map(_exit_forked_worker, range(40)))
+    # An input error raised in a worker reaches the caller as itself.
+    with pytest.raises(InputError, match="frame.npy: frame 5 is empty") as caught:
+        list(Processes(2).map(_bad_frame, range(40)))
+    assert caught.value.source == "frame.npy"
+    err = pickle.loads(pickle.dumps(InputError("a.npz", "truncated")))
+    assert (err.source, err.problem, str(err)) == ("a.npz", "truncated", "a.npz: truncated")
+
+
+def test_processes_keep_order_and_stop_early():
+    """Results come in item order whichever process computed them, and a caller
+    that stops early leaves no worker behind."""
+    import multiprocessing
+
+    assert list(Processes(3).map(_scaled, range(101), factor=2)) == list(range(0, 202, 2))
+    first = []
+    for value in Processes(2).map(_slow_scaled, range(200), factor=1):
+        first.append(value)
+        if len(first) == 5:
+            break
+    assert first == [0, 1, 2, 3, 4]
+    deadline = time.time() + 10
+    while multiprocessing.active_children() and time.time() < deadline:
+        time.sleep(0.05)
+    assert not multiprocessing.active_children()
 
 
 def _scaled(item, factor):
     return item * factor
+
+
+def _slow_scaled(item, factor):
+    time.sleep(0.002)
+    return item * factor
+
+
+def _bad_frame(item):
+    if item == 5:
+        raise InputError("frame.npy", "frame 5 is empty")
+    return item
 
 
 def _fail_on_two(item):

@@ -32,6 +32,11 @@ class InputError(McubedError):
         self.problem = problem
         super().__init__(problem if source is None else f"{source}: {problem}")
 
+    def __reduce__(self):
+        # Raised in a worker process (`mcubed.parallel`), it reaches the
+        # caller pickled; the default would call __init__ with the message alone.
+        return type(self), (self.source, self.problem)
+
 
 def reason(exc: BaseException) -> str:
     """A library's exception as a short phrase for an `InputError`: its type and

@@ -1,23 +1,25 @@
 """Running independent per-frame work on several cores or machines.
 
 The per-frame stages (surface extraction, registration, labelling) spend their
-time in NumPy, SciPy's KD-tree and ndimage, which release the GIL, so a thread
-pool runs them in parallel without copying the frames to other processes
-(`Threads`, the default, which gives the one stage that holds the GIL to
-forked worker processes, `Processes`). `DaskEngine` runs them on a
-dask.distributed cluster. Either way each task is a module-level function of a
-frame index and some shared objects, results come back in frame order, and the
-output does not depend on the engine or the number of workers.
+time in NumPy, SciPy's ndimage and a k-d tree. Surface extraction's few large
+array operations release the GIL, so a thread pool runs it in parallel without
+copying the frames to other processes (`Threads`, the default engine). The
+other stages make many small NumPy calls, which hold the GIL between them: the
+default engine gives them to forked worker processes (`Processes`).
+`DaskEngine` runs every stage on a dask.distributed cluster. Either way each
+task is a module-level function of a frame index and some shared objects,
+results come back in frame order, and the output does not depend on the
+engine or the number of workers.
 """
 
 from __future__ import annotations
 
 import multiprocessing
 import os
+import queue
 import signal
 from collections import deque
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from contextvars import ContextVar
 from functools import partial
@@ -95,11 +97,16 @@ class Threads:
     """Per-frame tasks on a pool of threads in this process (the default engine).
 
     Tasks marked ``gil_bound`` (many small NumPy calls, which hold the GIL
-    between them: labelling, the articulated registration) go to forked
-    processes instead where the platform has them (`Processes`): with 2
-    workers, the quadruped's labelling ran 1.71× faster than serially that way
-    against 1.07× on threads, its articulated registration 1.26× against 0.78×
-    (``benchmarks/bench_workers.py --subject quadruped``, ``--engine plain-threads``).
+    between them: registration, labelling, the articulated registration) go
+    to forked processes instead where the platform has them (`Processes`):
+    with 2 workers, the quadruped's labelling ran 1.71× faster than serially
+    that way against 1.07× on threads, its articulated registration 1.26×
+    against 0.78× (``benchmarks/bench_workers.py --subject quadruped``,
+    ``--engine plain-threads``), and the first registration of the human
+    1.64–1.76× against 1.34–1.59×, of the quadruped 1.54× against 1.30×
+    (three runs of ten alternated rounds each). Surface extraction stays on
+    threads: its samples are larger to send back than its work is to share
+    (1.25–1.29× on processes, 1.25–1.36× on threads).
 
     Parameters
     ----------
@@ -127,46 +134,104 @@ class Threads:
 _FORK_SHARED: dict[str, Any] = {}
 
 
-def _call_with_shared(fn: Callable[..., R], batch: list) -> list:
-    return [fn(item, **_FORK_SHARED) for item in batch]
-
-
-def _batches(items: Iterable[Any], size: int) -> Iterator[list]:
-    batch = []
-    for item in items:
-        batch.append(item)
-        if len(batch) == size:
-            yield batch
-            batch = []
-    if batch:
-        yield batch
-
-
 def _quiet_worker() -> None:
-    # Interrupts are the parent's to handle (it stops the pool and says so);
+    # Interrupts are the parent's to handle (it stops the workers and says so);
     # a worker would only print a traceback.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
+class _Batches:
+    """The batches of one `Processes.map`, handed out one at a time to
+    whichever process (a forked worker or the calling one) asks next.
+
+    ``slots`` bounds the batches the workers have computed and the caller not
+    yet taken, so a long sequence never has more than a few frames' results
+    waiting in memory."""
+
+    def __init__(self, ctx, items: list, size: int, window: int):
+        self.items, self.size = items, size
+        self.count = (len(items) + size - 1) // size
+        self._next = ctx.RawValue("q", 0)
+        self._lock = ctx.Lock()
+        self.slots = ctx.Semaphore(window)
+        self.results = ctx.Queue()
+
+    def take(self) -> int:
+        """Index of the next batch nobody has taken (``count`` once all are)."""
+        with self._lock:
+            k = self._next.value
+            self._next.value = min(k + 1, self.count)
+        return k
+
+    def run(self, fn: Callable[..., R], k: int, shared: dict) -> list:
+        return [fn(item, **shared) for item in self.items[k * self.size:(k + 1) * self.size]]
+
+    def close(self) -> None:
+        """Hand out nothing more; wake the workers waiting for a slot."""
+        with self._lock:
+            self._next.value = self.count
+        for _ in range(self.count + 1):
+            self.slots.release()
+
+
+def _worker(fn: Callable[..., R], batches: _Batches) -> None:
+    """A forked worker: batches until none is left, each result to the caller."""
+    _quiet_worker()
+    try:
+        while True:
+            batches.slots.acquire()
+            k = batches.take()
+            if k >= batches.count:
+                break
+            try:
+                batches.results.put((k, True, batches.run(fn, k, _FORK_SHARED)))
+            except BaseException as exc:  # the caller raises it
+                batches.results.put((k, False, _portable(exc)))
+                break
+    finally:
+        batches.results.put(None)  # this worker is done
+        batches.results.close()
+        batches.results.join_thread()
+
+
+def _portable(exc: BaseException) -> BaseException:
+    """The exception itself if it survives pickling, else one of its kind
+    (`McubedError` or RuntimeError) with its message."""
+    import pickle
+
+    try:
+        pickle.loads(pickle.dumps(exc))
+        return exc
+    except Exception:
+        kind = McubedError if isinstance(exc, McubedError) else RuntimeError
+        return kind(f"{type(exc).__name__}: {exc}")
+
+
 class Processes:
-    """Per-frame tasks on forked worker processes.
+    """Per-frame tasks on forked worker processes and the calling one.
 
     Stages whose NumPy work is many small calls (labelling, the articulated
     registration) hold the GIL too long for threads to scale; processes do not
     share it. The workers are forked when a stage starts, so they inherit its
     shared objects (the volume sequence, the templates) without copying or
-    pickling them; only frame indices go out and per-frame results come back.
+    pickling them; only per-frame results come back. The calling process
+    works too, rather than waiting on a pool: with N workers it forks N - 1,
+    and batches of frames go to whichever process is free. On the built-in
+    human at 128³ (recorded stage calls, 2 workers, medians of 8 alternated
+    runs) labelling ran 1.83× faster than serially this way against 1.48× on
+    a pool of two (`concurrent.futures.ProcessPoolExecutor`), whose processes
+    share the two cores with the one that hands them work and collects it.
     Needs the ``fork`` start method (Linux, macOS); elsewhere `Threads` is used.
 
     Parameters
     ----------
     workers : int, optional
-        Processes (default: all cores).
+        Processes, the calling one included (default: all cores).
     """
 
     name = "processes"
-    #: Frames per task.
+    #: Frames per batch.
     batch = 4
 
     def __init__(self, workers: int | None = None):
@@ -186,22 +251,77 @@ class Processes:
         global _FORK_SHARED
         if _FORK_SHARED:
             raise RuntimeError("Processes.map does not nest")
+        ctx = multiprocessing.get_context("fork")
+        window = 4 * n
+        batches = _Batches(ctx, list(items), self.batch, window)
         _FORK_SHARED = shared
         try:
-            with ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("fork"),
-                                     initializer=_quiet_worker) as pool:
-                # A few frames per task: each round trip to a worker costs more
-                # than a small frame's work.
-                for results in _in_order(partial(pool.submit, _call_with_shared, fn),
-                                         _batches(items, self.batch), 4 * n):
-                    yield from results
-        except BrokenProcessPool:
-            raise EngineError(f"a worker process died running {fn.__name__}") from None
+            workers = [ctx.Process(target=_worker, args=(fn, batches), daemon=True) for _ in range(n - 1)]
+            for w in workers:
+                w.start()
         finally:
             _FORK_SHARED = {}
+        try:
+            yield from _collect(fn, batches, workers, shared, window)
+        finally:
+            batches.close()
+            for w in workers:
+                # Normally done already; after an error or an interrupt the
+                # results still on their way are not wanted.
+                w.join(timeout=0.0 if w.exitcode is not None else 0.5)
+                if w.is_alive():
+                    w.terminate()
+                    w.join()
+            batches.results.close()
 
     def close(self) -> None:
         pass
+
+
+def _collect(fn, batches: _Batches, workers: list, shared: dict, window: int) -> Iterator[Any]:
+    """Results of every batch in order: the workers' as they arrive, and the
+    calling process's own, computed while the next batch in order is not in
+    (and at most ``window`` batches wait)."""
+    done: dict[int, list] = {}
+    own: set[int] = set()
+    running = len(workers)
+
+    def receive(block: bool) -> bool:
+        nonlocal running
+        try:
+            message = batches.results.get(timeout=1.0) if block else batches.results.get_nowait()
+        except queue.Empty:
+            if block and any(w.exitcode not in (None, 0) for w in workers):
+                raise EngineError(f"a worker process died running {fn.__name__}") from None
+            return False
+        if message is None:
+            running -= 1
+        else:
+            k, ok, value = message
+            if not ok:
+                raise value
+            done[k] = value
+        return True
+
+    for k in range(batches.count):
+        while k not in done:
+            if receive(block=False):
+                continue
+            if len(done) < window:
+                mine = batches.take()
+                if mine < batches.count:
+                    done[mine] = batches.run(fn, mine, shared)
+                    own.add(mine)
+                    continue
+            if running == 0 and k not in done:
+                raise EngineError(f"a worker process died running {fn.__name__}")
+            receive(block=True)
+        results = done.pop(k)
+        if k in own:
+            own.discard(k)
+        else:
+            batches.slots.release()
+        yield from results
 
 
 class DaskEngine:

@@ -22,7 +22,7 @@ import numpy as np
 
 from .bodies import BodyMotion
 from .neighbours import SurfaceTree
-from .parallel import Threads
+from .parallel import Threads, map_ordered
 from .progress import progress
 
 
@@ -190,6 +190,15 @@ class FrameSurfaces:
         # Trees are rebuilt where they are needed (a worker process): cheaper
         # than sending them.
         return {"points": self.points, "_trees": {}}
+
+    def build_trees(self) -> None:
+        """Build every frame's tree not built yet, on threads (the builds run
+        outside the GIL). Before a stage forks its workers (`mcubed.parallel.
+        Processes`): they inherit the trees, and the calling process, which
+        uses them again later, keeps them."""
+        missing = [t for t in range(len(self.points)) if t not in self._trees]
+        for t, tree in zip(missing, map_ordered(lambda t: SurfaceTree(self.points[t]), missing)):
+            self._trees.setdefault(t, tree)
 
     def tree(self, t: int) -> SurfaceTree:
         tree = self._trees.get(t)
@@ -383,8 +392,9 @@ def register_sequence(
     frames = [t for t in range(len(surfaces)) if t != reference and len(surfaces.points[t])]
 
     engine = engine or Threads()
-    done = engine.map(_register_one, frames, templates=templates, surfaces=surfaces, rotations=rot,
-                      translations=trans, params=params)
+    surfaces.build_trees()
+    done = engine.map(_register_one, frames, gil_bound=True, templates=templates, surfaces=surfaces,
+                      rotations=rot, translations=trans, params=params)
     done = progress(done, "registration", show, len(frames))
     for t, (r, tr, rs) in zip(frames, done):
         rot[t], trans[t], res[t] = r, tr, rs
