@@ -156,6 +156,8 @@ class _Batches:
         self._lock = ctx.Lock()
         self.slots = ctx.Semaphore(window)
         self.results = ctx.Queue()
+        #: Workers whose last message has not come yet (kept by the caller).
+        self.running = 0
 
     def take(self) -> int:
         """Index of the next batch nobody has taken (``count`` once all are)."""
@@ -167,11 +169,11 @@ class _Batches:
     def run(self, fn: Callable[..., R], k: int, shared: dict) -> list:
         return [fn(item, **shared) for item in self.items[k * self.size:(k + 1) * self.size]]
 
-    def close(self) -> None:
-        """Hand out nothing more; wake the workers waiting for a slot."""
+    def close(self, workers: int) -> None:
+        """Hand out nothing more; wake the ``workers`` that may wait for a slot."""
         with self._lock:
             self._next.value = self.count
-        for _ in range(self.count + 1):
+        for _ in range(workers):
             self.slots.release()
 
 
@@ -261,18 +263,20 @@ class Processes:
                 w.start()
         finally:
             _FORK_SHARED = {}
+        batches.running = len(workers)
         try:
             yield from _collect(fn, batches, workers, shared, window)
         finally:
-            batches.close()
-            for w in workers:
-                # Normally done already; after an error or an interrupt the
-                # results still on their way are not wanted.
-                w.join(timeout=0.0 if w.exitcode is not None else 0.5)
-                if w.is_alive():
+            batches.close(len(workers))
+            # Workers that have sent their last message are exiting: they are
+            # not waited for (taking down a large forked process's memory costs
+            # several milliseconds) and are reaped when the next stage starts
+            # its own. After an error or an interrupt, the others' results are
+            # not wanted.
+            if batches.running:
+                for w in workers:
                     w.terminate()
                     w.join()
-            batches.results.close()
 
     def close(self) -> None:
         pass
@@ -284,10 +288,8 @@ def _collect(fn, batches: _Batches, workers: list, shared: dict, window: int) ->
     (and at most ``window`` batches wait)."""
     done: dict[int, list] = {}
     own: set[int] = set()
-    running = len(workers)
 
     def receive(block: bool) -> bool:
-        nonlocal running
         try:
             message = batches.results.get(timeout=1.0) if block else batches.results.get_nowait()
         except queue.Empty:
@@ -295,7 +297,7 @@ def _collect(fn, batches: _Batches, workers: list, shared: dict, window: int) ->
                 raise EngineError(f"a worker process died running {fn.__name__}") from None
             return False
         if message is None:
-            running -= 1
+            batches.running -= 1
         else:
             k, ok, value = message
             if not ok:
@@ -313,7 +315,7 @@ def _collect(fn, batches: _Batches, workers: list, shared: dict, window: int) ->
                     done[mine] = batches.run(fn, mine, shared)
                     own.add(mine)
                     continue
-            if running == 0 and k not in done:
+            if batches.running == 0 and k not in done:
                 raise EngineError(f"a worker process died running {fn.__name__}")
             receive(block=True)
         results = done.pop(k)
@@ -321,6 +323,13 @@ def _collect(fn, batches: _Batches, workers: list, shared: dict, window: int) ->
             own.discard(k)
         else:
             batches.slots.release()
+        if k == batches.count - 1:
+            # Before the last results (a caller may stop pulling once it has
+            # them): every worker's last message, after which it writes
+            # nothing more and exits on its own.
+            batches.close(len(workers))
+            while batches.running:
+                receive(block=True)
         yield from results
 
 
