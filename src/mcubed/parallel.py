@@ -1,15 +1,14 @@
 """Running independent per-frame work on several cores or machines.
 
 The per-frame stages (surface extraction, registration, labelling) spend their
-time in NumPy, SciPy's ndimage and a k-d tree. Surface extraction's few large
-array operations release the GIL, so a thread pool runs it in parallel without
-copying the frames to other processes (`Threads`, the default engine). The
-other stages make many small NumPy calls, which hold the GIL between them: the
-default engine gives them to forked worker processes (`Processes`).
-`DaskEngine` runs every stage on a dask.distributed cluster. Either way each
-task is a module-level function of a frame index and some shared objects,
-results come back in frame order, and the output does not depend on the
-engine or the number of workers.
+time in NumPy, SciPy's ndimage and a k-d tree, in many small calls that hold
+the GIL between them, so threads hardly run them in parallel: the default
+engine (`Threads`) gives them to forked worker processes (`Processes`), which
+inherit a stage's shared objects instead of copying them, and keeps threads
+for the helpers' work that releases the GIL. `DaskEngine` runs the stages on
+a dask.distributed cluster. Either way each task is a module-level function of
+a frame index and some shared objects, results come back in frame order, and
+the output does not depend on the engine or the number of workers.
 """
 
 from __future__ import annotations
@@ -97,16 +96,15 @@ class Threads:
     """Per-frame tasks on a pool of threads in this process (the default engine).
 
     Tasks marked ``gil_bound`` (many small NumPy calls, which hold the GIL
-    between them: registration, labelling, the articulated registration) go
-    to forked processes instead where the platform has them (`Processes`):
-    with 2 workers, the quadruped's labelling ran 1.71× faster than serially
-    that way against 1.07× on threads, its articulated registration 1.26×
-    against 0.78× (``benchmarks/bench_workers.py --subject quadruped``,
-    ``--engine plain-threads``), and the first registration of the human
-    1.64–1.76× against 1.34–1.59×, of the quadruped 1.54× against 1.30×
-    (three runs of ten alternated rounds each). Surface extraction stays on
-    threads: its samples are larger to send back than its work is to share
-    (1.25–1.29× on processes, 1.25–1.36× on threads).
+    between them: every per-frame stage) go to forked processes instead
+    where the platform has them (`Processes`). With 2 workers
+    (``benchmarks/bench_workers.py --engine threads,plain-threads``,
+    2026-12-15), the human's registration ran 1.72× faster than serially
+    that way against 1.51× on threads, its labelling 1.69× against 0.95×; the
+    quadruped's registration 1.50× against 1.25×, its articulated
+    registration 1.71× against 0.88×; surface extraction 1.35× against 1.15×
+    on the quadruped and 1.46× against 1.36× on the human (``--engine
+    threads,processes``, measured while this engine still kept it on threads).
 
     Parameters
     ----------
@@ -219,11 +217,11 @@ class Processes:
     shared objects (the volume sequence, the templates) without copying or
     pickling them; only per-frame results come back. The calling process
     works too, rather than waiting on a pool: with N workers it forks N - 1,
-    and batches of frames go to whichever process is free. On the built-in
-    human at 128³ (recorded stage calls, 2 workers, medians of 8 alternated
-    runs) labelling ran 1.83× faster than serially this way against 1.48× on
-    a pool of two (`concurrent.futures.ProcessPoolExecutor`), whose processes
-    share the two cores with the one that hands them work and collects it.
+    and batches of frames go to whichever process is free. A pool
+    (`concurrent.futures.ProcessPoolExecutor`, before this) had its workers
+    share the cores with the process that fed them and collected their
+    results: the human's labelling on 2 workers ran 1.41–1.61× faster than
+    serially on it, 1.69–1.75× this way (``benchmarks/bench_workers.py``).
     Needs the ``fork`` start method (Linux, macOS); elsewhere `Threads` is used.
 
     Parameters

@@ -318,7 +318,7 @@ def sample_sequence(volumes: VolumeSequence, timer: _Timer, show: bool, engine: 
     pts, surf, wts, n_occ = [], [], [], []
     start = time.perf_counter()
     frames = range(volumes.n_frames)
-    done = engine.map(_sample_frame, frames, volumes=volumes)
+    done = engine.map(_sample_frame, frames, gil_bound=True, volumes=volumes)
     for t, (s, n, normals) in zip(frames, progress(done, "surface", show, len(frames))):
         pts.append(s.points)
         surf.append(s.surface)
