@@ -211,9 +211,8 @@ def _portable(exc: BaseException) -> BaseException:
 class Processes:
     """Per-frame tasks on forked worker processes and the calling one.
 
-    Stages whose NumPy work is many small calls (labelling, the articulated
-    registration) hold the GIL too long for threads to scale; processes do not
-    share it. The workers are forked when a stage starts, so they inherit its
+    The per-frame stages' NumPy work is many small calls, which hold the GIL
+    too long for threads to scale; processes do not share it. The workers are forked when a stage starts, so they inherit its
     shared objects (the volume sequence, the templates) without copying or
     pickling them; only per-frame results come back. The calling process
     works too, rather than waiting on a pool: with N workers it forks N - 1,
@@ -221,7 +220,7 @@ class Processes:
     (`concurrent.futures.ProcessPoolExecutor`, before this) had its workers
     share the cores with the process that fed them and collected their
     results: the human's labelling on 2 workers ran 1.41–1.61× faster than
-    serially on it, 1.69–1.75× this way (``benchmarks/bench_workers.py``).
+    serially on it, 1.65–1.84× this way (``benchmarks/bench_workers.py``).
     Needs the ``fork`` start method (Linux, macOS); elsewhere `Threads` is used.
 
     Parameters
