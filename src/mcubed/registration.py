@@ -197,7 +197,9 @@ class FrameSurfaces:
         Processes`): they inherit the trees, and the calling process, which
         uses them again later, keeps them."""
         missing = [t for t in range(len(self.points)) if t not in self._trees]
-        for t, tree in zip(missing, map_ordered(lambda t: SurfaceTree(self.points[t]), missing)):
+        # All at once: the threads are gone before any fork that follows.
+        trees = list(map_ordered(lambda t: SurfaceTree(self.points[t]), missing))
+        for t, tree in zip(missing, trees):
             self._trees.setdefault(t, tree)
 
     def tree(self, t: int) -> SurfaceTree:
