@@ -123,7 +123,8 @@ class Parameters:
         the remainders).
     workers : int or None
         Workers for the per-frame stages (None: all cores; `mcubed.parallel.Threads`,
-        which runs labelling on forked processes); results do not depend on it.
+        which runs them on forked processes, the calling one among them);
+        results do not depend on it.
     max_extent : int or None
         Subjects larger than this many voxels are analysed on coarser blocks
         (`mcubed.resolution`); None analyses every input at its own resolution.
@@ -567,8 +568,8 @@ def run(
     show_progress : bool
         Show progress bars on stderr.
     engine : Threads or DaskEngine, optional
-        Where the per-frame stages run (`mcubed.parallel`); default: threads of
-        this process, ``params.workers`` of them.
+        Where the per-frame stages run (`mcubed.parallel`); default:
+        ``Threads(params.workers)``, which forks processes for them.
 
     Returns
     -------

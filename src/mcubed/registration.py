@@ -379,7 +379,8 @@ def register_sequence(
     surfaces : FrameSurfaces
         Surface voxels of every frame.
     engine : Threads or DaskEngine, optional
-        Where the frames are registered (default: threads on all cores).
+        Where the frames are registered (default: `Threads`, which forks
+        processes for them, on all cores).
 
     Returns
     -------

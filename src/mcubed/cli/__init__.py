@@ -159,8 +159,8 @@ def build_parser() -> argparse.ArgumentParser:
     if hasattr(d, "workers"):
         perf = run.add_argument_group("performance")
         perf.add_argument("--workers", type=_int_at_least(1, 1024), metavar="N",
-                          help="workers for the per-frame stages (threads; labelling on forked "
-                               "processes), default all cores; results do not depend on it")
+                          help="workers for the per-frame stages (forked processes, this one "
+                               "among them), default all cores; results do not depend on it")
         perf.add_argument("--dask", metavar="ADDRESS",
                           help="run the per-frame stages on a dask.distributed cluster: a "
                                "scheduler address (tcp://host:8786), or 'local' / 'local:N' for "
