@@ -15,9 +15,9 @@ and with ``--workers`` workers, serial and parallel runs alternating,
 * labelling: a body for every occupied voxel of every frame.
 
 The engines (``--engine``): ``threads``, the default, which hands the stages
-marked GIL-bound (registration, articulation, labelling) to forked processes;
-``processes`` for every stage; ``plain-threads``, threads for every stage (what
-the GIL-bound stages would get without the hand-over). Several engines,
+marked GIL-bound (all of these) to forked processes; ``processes`` for every
+stage; ``plain-threads``, threads for every stage (what the stages would get
+without the hand-over). Several engines,
 comma-separated, run in the same rounds, each against the same serial run.
 
 Usage::

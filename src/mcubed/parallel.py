@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import pickle
 import queue
 import signal
 from collections import deque
@@ -148,7 +149,7 @@ class _Batches:
     waiting in memory."""
 
     def __init__(self, ctx, items: list, size: int, window: int):
-        self.items, self.size = items, size
+        self.items, self.size, self.window = items, size, window
         self.count = (len(items) + size - 1) // size
         self._next = ctx.RawValue("q", 0)
         self._lock = ctx.Lock()
@@ -198,8 +199,6 @@ def _worker(fn: Callable[..., R], batches: _Batches) -> None:
 def _portable(exc: BaseException) -> BaseException:
     """The exception itself if it survives pickling, else one of its kind
     (`McubedError` or RuntimeError) with its message."""
-    import pickle
-
     try:
         pickle.loads(pickle.dumps(exc))
         return exc
@@ -251,8 +250,7 @@ class Processes:
         if _FORK_SHARED:
             raise RuntimeError("Processes.map does not nest")
         ctx = multiprocessing.get_context("fork")
-        window = 4 * n
-        batches = _Batches(ctx, list(items), self.batch, window)
+        batches = _Batches(ctx, list(items), self.batch, window=4 * n)
         _FORK_SHARED = shared
         try:
             workers = [ctx.Process(target=_worker, args=(fn, batches), daemon=True) for _ in range(n - 1)]
@@ -262,7 +260,7 @@ class Processes:
             _FORK_SHARED = {}
         batches.running = len(workers)
         try:
-            yield from _collect(fn, batches, workers, shared, window)
+            yield from _collect(fn, batches, workers, shared)
         finally:
             batches.close(len(workers))
             # Workers that have sent their last message are exiting: they are
@@ -279,10 +277,10 @@ class Processes:
         pass
 
 
-def _collect(fn, batches: _Batches, workers: list, shared: dict, window: int) -> Iterator[Any]:
+def _collect(fn, batches: _Batches, workers: list, shared: dict) -> Iterator[Any]:
     """Results of every batch in order: the workers' as they arrive, and the
     calling process's own, computed while the next batch in order is not in
-    (and at most ``window`` batches wait)."""
+    (and at most ``batches.window`` batches wait)."""
     done: dict[int, list] = {}
     own: set[int] = set()
 
@@ -306,7 +304,7 @@ def _collect(fn, batches: _Batches, workers: list, shared: dict, window: int) ->
         while k not in done:
             if receive(block=False):
                 continue
-            if len(done) < window:
+            if len(done) < batches.window:
                 mine = batches.take()
                 if mine < batches.count:
                     done[mine] = batches.run(fn, mine, shared)
