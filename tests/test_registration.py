@@ -198,3 +198,19 @@ def test_batches_cover_the_bodies_with_points_and_keep_results():
     np.testing.assert_allclose(res, res_all, atol=1e-12)
     # The empty body keeps its pose.
     np.testing.assert_array_equal(rot[-1], np.eye(3))
+
+
+def test_trees_built_ahead_are_kept_and_answer_as_built_on_demand():
+    """`FrameSurfaces.build_trees` builds the missing trees only, and each
+    answers as the tree `tree(t)` would build on its own."""
+    rng = np.random.default_rng(3)
+    points = [np.unique(rng.integers(0, 30, (400, 3)), axis=0).astype(float) for _ in range(5)]
+    ahead, on_demand = FrameSurfaces(points), FrameSurfaces(points)
+    kept = ahead.tree(2)
+    ahead.build_trees()
+    assert ahead.tree(2) is kept and sorted(ahead._trees) == list(range(5))
+    queries = rng.uniform(-2, 32, (50, 3))
+    for t in range(5):
+        d1, i1 = ahead.tree(t).query(queries)
+        d2, i2 = on_demand.tree(t).query(queries)
+        assert np.array_equal(d1, d2) and np.array_equal(i1, i2)
