@@ -19,7 +19,7 @@ import pytest
 from mcubed.cli import main
 from mcubed.errors import InputError
 from mcubed.export import motion_arrays
-from mcubed.parallel import EngineError, Processes, Threads
+from mcubed.parallel import EngineError, Processes, Threads, stage_task
 from mcubed.pipeline import Parameters, run
 from mcubed.synth.render import render_sequence
 from mcubed.synth.subjects import SUBJECTS
@@ -71,6 +71,7 @@ def _exit_worker(item):
 _CALLER = os.getpid()
 
 
+@stage_task("test")
 def _exit_forked_worker(item):
     # A forked worker dies (the calling process works too, and must survive).
     if os.getpid() != _CALLER:
@@ -93,7 +94,7 @@ def test_processes_pass_shared_objects_and_errors():
     assert list(Processes(2).map(_scaled, range(5), factor=3)) == [0, 3, 6, 9, 12]
     with pytest.raises(ValueError, match="item 2"):
         list(Processes(2).map(_fail_on_two, range(4)))
-    with pytest.raises(EngineError, match="worker process died"):
+    with pytest.raises(EngineError, match="worker process died running the test stage"):
         list(Processes(2).map(_exit_forked_worker, range(40)))
     # An input error raised in a worker reaches the caller as itself.
     with pytest.raises(InputError, match="frame.npy: frame 5 is empty") as caught:

@@ -26,7 +26,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from .bodies import BodyMotion
-from .parallel import Threads
+from .parallel import Threads, stage_task
 from .progress import progress
 from .registration import (
     FrameSurfaces,
@@ -93,6 +93,7 @@ def _apart(motion: BodyMotion, parents: np.ndarray, joints: np.ndarray, referenc
     return apart
 
 
+@stage_task("articulated registration")
 def articulate_frame(t: int, templates: Templates, surfaces: FrameSurfaces, rotations: np.ndarray,
                      translations: np.ndarray, parents: np.ndarray, levels: list[np.ndarray],
                      joints: np.ndarray, params: ArticulationParameters,

@@ -83,6 +83,19 @@ def _in_order(submit: Callable[[Any], Any], items: Iterable[Any], window: int) -
             fut.cancel()
 
 
+def stage_task(stage: str) -> Callable[[Callable[..., R]], Callable[..., R]]:
+    """Mark a function as the per-frame task of ``stage`` (what a failure names)."""
+    def mark(fn: Callable[..., R]) -> Callable[..., R]:
+        fn.stage = stage
+        return fn
+    return mark
+
+
+def _task_name(fn: Callable) -> str:
+    stage = getattr(fn, "stage", None)
+    return f"the {stage} stage" if stage else getattr(fn, "__name__", "a task")
+
+
 def map_ordered(fn: Callable[[T], R], items: Iterable[T], workers: int | None = None) -> Iterator[R]:
     """``map(fn, items)`` on ``workers`` threads (default: all cores), in order."""
     n = _count(workers)
@@ -289,7 +302,7 @@ def _collect(fn, batches: _Batches, workers: list, shared: dict) -> Iterator[Any
             message = batches.results.get(timeout=1.0) if block else batches.results.get_nowait()
         except queue.Empty:
             if block and any(w.exitcode not in (None, 0) for w in workers):
-                raise EngineError(f"a worker process died running {fn.__name__}") from None
+                raise EngineError(f"a worker process died running {_task_name(fn)}") from None
             return False
         if message is None:
             batches.running -= 1
@@ -311,7 +324,7 @@ def _collect(fn, batches: _Batches, workers: list, shared: dict) -> Iterator[Any
                     own.add(mine)
                     continue
             if batches.running == 0 and k not in done:
-                raise EngineError(f"a worker process died running {fn.__name__}")
+                raise EngineError(f"a worker process died running {_task_name(fn)}")
             receive(block=True)
         results = done.pop(k)
         if k in own:
@@ -383,7 +396,7 @@ class DaskEngine:
         try:
             yield from _in_order(partial(self.client.submit, fn, pure=False, **futures), items, window)
         except KilledWorker as exc:
-            raise EngineError(f"a dask worker died running {getattr(fn, '__name__', 'a task')}: {exc}") from None
+            raise EngineError(f"a dask worker died running {_task_name(fn)}: {exc}") from None
         finally:
             for fut in futures.values():
                 fut.release()

@@ -66,7 +66,7 @@ from .matching import (
     track_frame,
 )
 from .naming import body_names
-from .parallel import DaskEngine, Processes, Threads, map_ordered, worker_count
+from .parallel import DaskEngine, Processes, Threads, map_ordered, stage_task, worker_count
 from .progress import progress
 from .refinement import RefineParameters, merge_and_prune, refine_bodies
 from .registration import (
@@ -296,6 +296,7 @@ class _Timer:
         return now
 
 
+@stage_task("surface")
 def _sample_frame(t: int, volumes):
     """Task of the surface stage: frame ``t``'s weighted sample (and, for the
     reference frame, its surface normals)."""
@@ -828,6 +829,7 @@ def _world_transforms(motion: BodyMotion, grid: Grid) -> np.ndarray:
     return m
 
 
+@stage_task("labelling")
 def _label_frame(t: int, source: VolumeSequence, factor: int, reference: ReferenceLabels,
                  motion: BodyMotion) -> np.ndarray:
     """Task of the labelling stage: the body of each occupied input voxel of frame ``t``."""

@@ -22,7 +22,7 @@ import numpy as np
 
 from .bodies import BodyMotion
 from .neighbours import SurfaceTree
-from .parallel import Threads, map_ordered
+from .parallel import Threads, map_ordered, stage_task
 from .progress import progress
 
 
@@ -406,6 +406,7 @@ def register_sequence(
     return BodyMotion(rot, trans), res
 
 
+@stage_task("registration")
 def _register_one(t: int, templates: Templates, surfaces: FrameSurfaces, rotations: np.ndarray,
                   translations: np.ndarray, params: RegistrationParameters):
     """Task of the registration stage: frame ``t``'s poses from the starting ones."""
