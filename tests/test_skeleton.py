@@ -9,6 +9,7 @@ from analytic import axis_angle, random_rotation
 from mcubed.bodies import BodyMotion
 from mcubed.skeleton import (
     Skeleton,
+    body_extent,
     build_skeleton,
     contact_counts,
     forward_joint_positions,
@@ -189,3 +190,50 @@ def test_parents_touch_in_the_reference_frame():
     sk = build_skeleton(motion, frames, frame_labels, points, labels, sizes)
     assert sk.contact[2, 1] > sk.contact[2, 0]
     assert sk.parents.tolist() == [-1, 0, 0]
+
+
+def _hanging_child():
+    """Reference voxels of a parent block and of a 16-voxel child block below
+    it (4 × 4 in section), and where they touch."""
+    parts = [_block((0, 0, 16), (24, 8, 24)), _block((8, 2, 0), (12, 6, 16))]
+    points = np.concatenate(parts)
+    labels = np.repeat([0, 1], [len(p) for p in parts])
+    return points, labels, np.array([9.5, 3.5, 15.5])
+
+
+def _skeleton(points, labels, motion, **kw):
+    return build_skeleton(motion, [points], [labels], points, labels, np.bincount(labels), **kw)
+
+
+def test_a_joint_the_motion_holds_is_kept_where_it_is():
+    """Near the contact, or far from it: where the motion holds a joint, the
+    motion says where it is."""
+    points, labels, contact = _hanging_child()
+    for joint in (contact + [1.5, 0.0, -3.0], contact + [0.5, 0.0, -12.0]):
+        sk = _skeleton(points, labels, _child_about(joint, [_ball(t) for t in range(T)]))
+        assert sk.parents.tolist() == [-1, 0]
+        assert np.linalg.norm(sk.joints[1] - joint) < 0.1
+        assert sk.joint_residuals[1] < 1e-6
+
+
+def test_a_joint_the_motion_does_not_hold_falls_back_to_the_contact():
+    """A lost limb's poses (turning about a point 12 voxels down the child, and
+    thrown about by 20 voxels from frame to frame) hold no joint: it stays where
+    the bodies meet, with the residual of that point."""
+    points, labels, contact = _hanging_child()
+    far = contact + np.array([0.5, 0.0, -12.0])
+    motion = _child_about(far, [_ball(t) for t in range(T)])
+    rng = np.random.default_rng(0)
+    motion.translations[1:, 1] += rng.normal(0.0, 20.0, (T - 1, 3))
+    sk = _skeleton(points, labels, motion)
+    assert np.linalg.norm(sk.joints[1] - contact) < 1e-9
+    held = _skeleton(points, labels, motion, unheld_residual=np.inf)
+    assert np.linalg.norm(held.joints[1] - contact) > 16 / 3  # what the motion alone gives
+    assert sk.joint_residuals[1] > 5 * 2.2  # five times the child's thickness
+
+
+def test_body_extent_of_a_block():
+    length, thickness = body_extent(_block((0, 0, 0), (16, 4, 4)).astype(float))
+    assert length == pytest.approx(15.0)
+    assert thickness == pytest.approx(2.0 * np.sqrt(1.25))  # twice the std of 0, 1, 2, 3
+    assert body_extent(np.zeros((1, 3))) == (0.0, 0.0)

@@ -20,7 +20,13 @@ Joint centres (``joints="motion"``, default)
     of revolution about the axis, such as a turntable's drum, could belong to
     either); for bodies that barely move against each other, from their contact
     centre. The joint is then constant in both bodies, so bone lengths are
-    constant by construction.
+    constant by construction. Where no point stays fixed in both bodies (the
+    RMS residual is several times the child's thickness: the child's poses are
+    wrong, as a galloping horse's front leg's are once registration loses it),
+    the least-squares point means nothing; if it also lies far from where the
+    two bodies touch (beyond a third of the child's length), the contact
+    centre is kept instead, so that whatever then tracks the child swings it
+    about the right place.
 
 Joint centres (``joints="paper"``)
     As in M³, per frame: points are grown along each ellipsoid's axes from its
@@ -321,8 +327,27 @@ def _solve_joint(motion: BodyMotion, parent: int, child: int, prior: np.ndarray,
         r = np.linalg.norm(np.einsum("tij,j->ti", a, j) - y, axis=1)
         scale = max(float(np.median(r)), 1e-3)
         w = 1.0 / np.maximum(r, scale)  # Huber-like: frames far off count less
-    r = np.linalg.norm(np.einsum("tij,j->ti", a, j) - y, axis=1)
-    return j, float(np.sqrt(np.mean(r**2))), open_dirs
+    return j, _joint_residual(motion, parent, child, j), open_dirs
+
+
+def body_extent(points: np.ndarray) -> tuple[float, float]:
+    """Length and thickness of a set of points: its extent along its main axis,
+    and twice the standard deviation along its middle axis (zeros for fewer
+    than two points)."""
+    if len(points) < 2:
+        return 0.0, 0.0
+    centred = points - points.mean(axis=0)
+    evals, evecs = np.linalg.eigh(centred.T @ centred / len(points))
+    proj = centred @ evecs[:, -1]
+    return float(proj.max() - proj.min()), 2.0 * float(np.sqrt(max(evals[1], 0.0)))
+
+
+def _joint_residual(motion: BodyMotion, parent: int, child: int, joint: np.ndarray) -> float:
+    """RMS distance (voxels) between ``joint`` as carried by the parent and by the child."""
+    a = motion.rotations[:, parent] - motion.rotations[:, child]
+    y = motion.translations[:, child] - motion.translations[:, parent]
+    r = np.linalg.norm(np.einsum("tij,j->ti", a, joint) - y, axis=1)
+    return float(np.sqrt(np.mean(r**2)))
 
 
 def _reference_gated(contact: np.ndarray, reference_points: np.ndarray, reference_labels: np.ndarray,
@@ -351,6 +376,8 @@ def build_skeleton(
     sizes: np.ndarray,
     frames: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
     contact: np.ndarray | None = None,
+    unheld_residual: float = 5.0,
+    unheld_offset: float = 1.0 / 3.0,
 ) -> Skeleton:
     """Topology and reference-frame joints of the identified bodies.
 
@@ -371,6 +398,11 @@ def build_skeleton(
     contact : ndarray [B, B], optional
         The contact graph, if already counted (``frame_points`` and
         ``frame_labels`` are then not used).
+    unheld_residual, unheld_offset : float
+        A joint whose residual exceeds ``unheld_residual`` times the child's
+        thickness and which lies farther than ``unheld_offset`` times the
+        child's length from the contact centre is replaced by that centre
+        (module notes; thickness and length as in `body_extent`).
     """
     n = len(sizes)
     if contact is None:
@@ -397,7 +429,14 @@ def build_skeleton(
             # Not touching in the reference frame: halfway between the bodies.
             other = ref[reference_labels == p].mean(axis=0)
             prior = 0.5 * (centroid + other)
-        joints[b], residuals[b], open_dirs = _solve_joint(motion, p, b, np.asarray(prior, float), 0.02, 3)
+        prior = np.asarray(prior, float)
+        joints[b], residuals[b], open_dirs = _solve_joint(motion, p, b, prior, 0.02, 3)
+        length, thickness = body_extent(ref[m])
+        if (residuals[b] > unheld_residual * thickness
+                and np.linalg.norm(joints[b] - prior) > unheld_offset * length):
+            joints[b] = prior
+            residuals[b] = _joint_residual(motion, p, b, prior)
+            continue
         if open_dirs.shape[1] == 1 and (p, b) in regions:
             # A hinge: its position along the axis from the bodies' own parts.
             axis = open_dirs[:, 0]
