@@ -6,8 +6,10 @@ import numpy as np
 from analytic import pivot_scene_surfaces, rotation_angle_deg
 
 from mcubed.bodies import BodyMotion
+from mcubed.labelling import ReferenceLabels
 from mcubed.registration import FrameSurfaces, RegistrationParameters, Templates
 from mcubed.tracking import TrackingParameters, fast_bodies, track_fast_bodies
+from mcubed.surface import frame_voxels
 
 SHAPE = (80, 80, 40)
 PIVOT = np.array([40.0, 40.0, 20.0])
@@ -63,3 +65,60 @@ def test_slow_bodies_are_left_alone():
     tracked = track_fast_bodies(templates, FrameSurfaces([pts] * 6), motion, np.array([-1]), np.zeros((1, 3)),
                                 RegistrationParameters(), TrackingParameters())
     assert tracked is motion
+
+
+
+STILL = 52.0  # degrees: the still paddle, between the swinging one's poses
+
+
+def _two_paddle_scene(angle_deg: float) -> np.ndarray:
+    """The block with the swinging paddle of `_scene`, and a second paddle held
+    still at STILL degrees from the same pivot."""
+    ijk = np.indices(SHAPE).reshape(3, -1).T.astype(float)
+    local = (ijk - PIVOT) @ _rot_z(STILL)
+    still = (local[:, 0] >= 3) & (local[:, 0] <= 30) & (np.abs(local[:, 1]) <= 1.0) & (np.abs(local[:, 2]) <= 3)
+    return _scene(angle_deg) | still.reshape(SHAPE)
+
+
+def test_a_fast_body_swinging_past_another_is_tracked_on_its_own_surface():
+    # From 35°, the still paddle at 52° is nearer than the swinging paddle's own
+    # 70°: ICP on the whole surface settles on the still paddle, which it fits
+    # as well as its own. Only the surface the other bodies do not explain is
+    # left to the swinging paddle.
+    angles = [0.0, 35.0, 70.0, 105.0, 70.0, 35.0]
+    frames = len(angles)
+    volumes = [_two_paddle_scene(a) for a in angles]
+    fv0 = frame_voxels(volumes[0])
+    occupied = fv0.occupied
+    rel = (occupied - PIVOT) @ _rot_z(STILL)
+    labels = np.where((rel[:, 0] >= 2.5) & (np.abs(rel[:, 1]) <= 1.5), 2,
+                      np.where(occupied[:, 0] >= PIVOT[0] - 0.5, 1, 0))  # block 0, swinging 1, still 2
+    surface = fv0.surface
+    templates = Templates.from_labels(occupied[surface].astype(float), fv0.surface_normals(), labels[surface], 3, 400)
+    surfaces = FrameSurfaces([fv.occupied[fv.surface].astype(float) for fv in map(frame_voxels, volumes)])
+    truth = np.array([_rot_z(a) for a in angles])
+    # Registration one frame behind, as in the test above.
+    rot = np.tile(np.eye(3), (frames, 3, 1, 1))
+    rot[1:, 1] = truth[:-1]
+    trans = np.zeros((frames, 3, 3))
+    trans[:, 1] = PIVOT - np.einsum("tij,j->ti", rot[:, 1], PIVOT)
+    lagging = BodyMotion(rot, trans)
+    parents = np.array([-1, 0, 0])
+    joints = np.array([PIVOT, PIVOT, PIVOT])
+    fast = np.array([False, True, False])
+    reference = ReferenceLabels.from_points(occupied, labels, 3)
+
+    def worst(params: TrackingParameters, ref: ReferenceLabels | None) -> float:
+        tracked = track_fast_bodies(templates, surfaces, lagging, parents, joints, RegistrationParameters(), params,
+                                    fast=fast, reference_labels=ref)
+        return max(rotation_angle_deg(tracked.rotations[t, 1] @ truth[t].T) for t in range(1, frames))
+
+    assert worst(TrackingParameters(), reference) < 3.0
+    # Without the reference labels, or with the radius at 0, it is caught.
+    assert worst(TrackingParameters(), None) > 10.0
+    assert worst(TrackingParameters(exclusive_radius=0.0), reference) > 10.0
+
+
+def _rot_z(angle_deg: float) -> np.ndarray:
+    a = np.radians(angle_deg)
+    return np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])

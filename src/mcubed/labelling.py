@@ -213,6 +213,33 @@ def refine_reference_labels(
 _CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
 
 
+def explained(points: np.ndarray, ref: ReferenceLabels, rotations: np.ndarray, translations: np.ndarray,
+              bodies, radius: float) -> np.ndarray:
+    """Which of a frame's points lie within ``radius`` voxels of the reference
+    voxels of any of ``bodies``, carried by their poses.
+
+    Parameters
+    ----------
+    points : ndarray [N, 3]
+        Voxel positions in the frame.
+    ref : ReferenceLabels
+    rotations, translations : ndarray [B, 3, 3], [B, 3]
+        The frame's poses of every body.
+    bodies : iterable of int
+    radius : float
+
+    Returns
+    -------
+    ndarray [N] bool
+    """
+    x = np.asarray(points, dtype=float)
+    out = np.zeros(len(x), dtype=bool)
+    for b in bodies:
+        r, tr = rotations[b], translations[b]
+        out |= ref.depth(b, (x - tr) @ r) >= -radius  # R^T (x - t)
+    return out
+
+
 def label_frame(occupied: np.ndarray, ref: ReferenceLabels, motion: BodyMotion, t: int) -> np.ndarray:
     """Body of every occupied voxel of frame ``t``: the body whose inverse pose
     carries it deepest into (or nearest to) that body's reference voxels.

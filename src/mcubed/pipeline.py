@@ -685,7 +685,7 @@ def _run(volumes: VolumeSequence, params: Parameters, show_progress: bool, engin
     # skeleton, and the joints solved again from their new motion.
     fast = fast_bodies(templates, motion, params.tracking)
     tracked = track_fast_bodies(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg,
-                                params.tracking, fast=fast)
+                                params.tracking, fast=fast, reference_labels=reference)
     if tracked is not motion:
         motion = tracked
         skeleton = skeleton_of(motion)

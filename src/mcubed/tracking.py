@@ -17,6 +17,13 @@ velocity prediction. The start whose result leaves the fewest template points
 off the frame's surface wins; the turned starts are only tried for bodies that
 the first three leave more than ``accept`` off the surface.
 
+The fast bodies are fitted to what the others leave: a frame's surface voxels
+within ``exclusive_radius`` voxels of the other bodies' reference voxels,
+carried by their poses, are taken out of the target. A leg's template
+otherwise settles as well on the torso's side or on the next leg, whose
+surface is as near as its own; on the horse at 128³ this brought the mesh
+error from 60.4 to 31.6 ‰ (radius 0.5: 54.8, 2: 42.9).
+
 A body is fast when its centre moves, in a tenth of the frames or more, by more
 than ``fast_step`` times its thickness (twice the middle standard deviation of
 its template points): ICP's reach is about a body's thickness. The horse's
@@ -35,6 +42,8 @@ import numpy as np
 
 from .articulation import tree_levels
 from .bodies import BodyMotion
+from .labelling import ReferenceLabels, explained
+from .neighbours import SurfaceTree
 from .registration import (
     FrameSurfaces,
     RegistrationParameters,
@@ -65,6 +74,10 @@ class TrackingParameters:
         A body whose best fit from its own, the previous relative and the
         predicted pose leaves at most this fraction of its template off the
         surface is not searched further (the turned starts).
+    exclusive_radius : float
+        Voxels: a frame's surface points within this distance of the other
+        bodies' reference voxels, carried by their poses, are left out of the
+        fast bodies' target (0 keeps every point).
     """
 
     enabled: bool = True
@@ -73,6 +86,7 @@ class TrackingParameters:
     anchor_weight: float = 0.2
     iterations: int = 4
     accept: float = 0.05
+    exclusive_radius: float = 1.0
 
 
 def fast_bodies(templates: Templates, motion: BodyMotion, params: TrackingParameters) -> np.ndarray:
@@ -113,7 +127,8 @@ def _best_start(templates: Templates, tree, starts: list[np.ndarray], joints: np
 def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotion,
                       parents: np.ndarray, joints: np.ndarray, reg: RegistrationParameters,
                       params: TrackingParameters, reference: int = 0,
-                      fast: np.ndarray | None = None) -> BodyMotion:
+                      fast: np.ndarray | None = None,
+                      reference_labels: ReferenceLabels | None = None) -> BodyMotion:
     """Poses of the fast bodies tracked down the skeleton (see the module notes).
 
     Parameters
@@ -129,6 +144,9 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
     params : TrackingParameters
     fast : ndarray [B] bool, optional
         `fast_bodies` of these templates and poses, if the caller has it.
+    reference_labels : ReferenceLabels, optional
+        The reference frame's labelled voxels; with them, the surface the other
+        bodies explain is taken out of the fast bodies' target.
 
     Returns
     -------
@@ -144,6 +162,7 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
         return motion
     rot = motion.rotations.copy()
     trans = motion.translations.copy()
+    slow = np.flatnonzero(~fast)
     turns = [rodrigues(np.radians(params.turn) * sign * np.eye(3)[axis])
              for axis in range(3) for sign in (1.0, -1.0)]
     icp = replace(reg, iterations=params.iterations)
@@ -153,9 +172,16 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
     for t in order:
         prev = t - 1 if t > reference else t + 1
         before = prev - 1 if t > reference else prev + 1
-        tree = surfaces.tree(t)
         if len(surfaces.points[t]) == 0:
             continue
+        tree = surfaces.tree(t)
+        if reference_labels is not None and params.exclusive_radius > 0:
+            # A leg's template otherwise settles on the torso or on the next
+            # leg, whose surface is as close as its own.
+            pts = surfaces.points[t].astype(float)
+            free = ~explained(pts, reference_labels, rot[t], trans[t], slow, params.exclusive_radius)
+            if free.any():
+                tree = SurfaceTree(pts[free])
         for level in levels:
             ids = level[fast[level]]
             if not ids.size:
