@@ -27,8 +27,9 @@ error from 60.4 to 31.6 ‰ (radius 0.5: 54.8, 2: 42.9).
 A body is fast when its centre moves, in a tenth of the frames or more, by more
 than ``fast_step`` times its thickness (twice the middle standard deviation of
 its template points): ICP's reach is about a body's thickness. The horse's
-legs move 2.8 to 8 times theirs; no body of the built-in subjects at 128³ moves
-more than 1.3 times its own, and they are left untouched, at no cost. On the
+legs move 2.8 to 8 times theirs; of the built-in subjects at 64³ and 128³ on
+seeds 0–2 only one quadruped leg (seed 1) does, and the rest are left
+untouched, at no cost. On the
 horse at 128³ it brought the mesh error from 100.5 to 68.0 ‰ when it was added
 (one rigid motion of the whole mesh: 80.7 ‰; `benchmarks/bench_shared.py` gives
 today's figure).
