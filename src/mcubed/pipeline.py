@@ -6,7 +6,9 @@ Data flow::
         for the whole run; empty frames are set aside and bridged at the end)
         ──fitting (frame 1)──▶ ellipsoids ──matching (frames 2…T)──▶ Paths
         ──identification──▶ bodies        (iterated on each remainder, see below)
-        ──bodies──▶ BodyMotion ──skeleton──▶ Skeleton, joint positions
+        ──registration, refinement (`register_bodies`)──▶ labelled reference
+        voxels, BodyMotion ──skeleton, tracking, articulation (`articulate`)──▶
+        Skeleton, joint positions
         ──labelling──▶ a body for every occupied voxel
 
 Iterative variant (default, as in M³): after a pass of steps 1–3, the largest body
@@ -552,6 +554,146 @@ def _components(points: np.ndarray, labels: np.ndarray, ids: np.ndarray) -> list
     return [np.array(g) for g in groups.values()]
 
 
+@dataclass
+class _Bodies:
+    """The bodies between registration and the skeleton: reference-frame voxels,
+    their labels and every frame's poses (`register_bodies`)."""
+
+    occupied: np.ndarray  # [M, 3] int: the reference frame's occupied voxels
+    labels: np.ndarray  # [M] int: their bodies
+    motion: BodyMotion
+    templates: Templates
+    surfaces: FrameSurfaces
+    probe: list[int]  # frames the refinement tested in
+    crops: dict  # the probe frames' occupied voxels (`_compact_crop`)
+    body_of_path: np.ndarray  # [P] int: body of every ellipsoid path
+
+
+def register_bodies(volumes: WorkingVolumes, samples: Samples, normals0: np.ndarray, labels0: np.ndarray,
+                    motion: BodyMotion, body_of_path: np.ndarray, params: Parameters, engine: Engine,
+                    show: bool) -> _Bodies:
+    """Exact body motion: register each body's reference voxels to every frame,
+    correct the reference labels with that motion, look for parts the
+    identification missed, and register again.
+
+    Parameters
+    ----------
+    volumes : WorkingVolumes
+    samples : Samples
+    normals0 : ndarray [S, 3]
+        Normals of the reference frame's surface voxels.
+    labels0 : ndarray [N] int
+        Bodies of the reference frame's samples (from identification).
+    motion : BodyMotion
+        Poses from the ellipsoid paths (`body_motion`).
+    body_of_path : ndarray [P] int
+    params : Parameters
+    engine : Engine
+    show : bool
+        Progress bars.
+    """
+    reg = params.registration
+    t_count = samples.n_frames
+    surfaces = FrameSurfaces([p[s] for p, s in zip(samples.points, samples.surface)])
+    ref_voxels = frame_voxels(volumes.frame(0))
+    occupied = ref_voxels.occupied
+    ref_surface = occupied[ref_voxels.surface].astype(float)
+    labels = nearest_labels(occupied.astype(float), samples.points[0], labels0)
+    templates = Templates.from_labels(ref_surface, normals0, labels[ref_voxels.surface],
+                                      motion.rotations.shape[1], reg.max_template_points)
+    motion, _ = register_sequence(templates, surfaces, motion, reg, engine=engine, show=show)
+    probe = np.unique(np.linspace(0, t_count - 1, min(t_count, params.refine.probe_frames)).round().astype(int))
+    probe = [int(t) for t in probe if t != 0]
+    # Reading (and cleaning) the probe frames is independent work: threads.
+    crops = dict(zip(probe, map_ordered(lambda t: _compact_crop(volumes.frame(t)), probe)))
+    labels, motion, known = refine_bodies(occupied, ref_voxels.surface, normals0, labels, motion,
+                                          surfaces, crops, reg, params.refine)
+    labels, motion, mapping = merge_and_prune(occupied, ref_voxels.surface, normals0, labels,
+                                              motion, surfaces, probe, reg, params.refine, known=known)
+    body_of_path = mapping[np.minimum(body_of_path, len(mapping) - 1)]
+    templates = Templates.from_labels(ref_surface, normals0, labels[ref_voxels.surface],
+                                      motion.rotations.shape[1], reg.max_template_points)
+    motion, _ = register_sequence(templates, surfaces, motion, reg, iterations=reg.refine_iterations,
+                                  engine=engine, show=show)
+    return _Bodies(occupied, labels, motion, templates, surfaces, probe, crops, body_of_path)
+
+
+def articulate(bodies: _Bodies, samples: Samples, params: Parameters, engine: Engine,
+               show: bool) -> tuple[Skeleton, BodyMotion, np.ndarray, np.ndarray]:
+    """Step 4 on the registered bodies: the skeleton, the fast bodies tracked down
+    it, the articulated registration, and the bodies renumbered in tree order.
+
+    Returns
+    -------
+    skeleton : Skeleton
+        In tree order (root first, parents before children).
+    motion : BodyMotion
+    labels : ndarray [M] int16
+        The reference voxels' bodies, refined at the joints.
+    body_of_path : ndarray [P] int
+    """
+    reg = params.registration
+    occupied, ref_labels, motion = bodies.occupied, bodies.labels, bodies.motion
+    templates, surfaces, crops = bodies.templates, bodies.surfaces, bodies.crops
+    n_bodies = motion.rotations.shape[1]
+    reference = ReferenceLabels.from_points(occupied, ref_labels, n_bodies)
+    sizes = np.bincount(ref_labels, minlength=n_bodies)
+    contact_frames = [0] + bodies.probe[:: max(1, len(bodies.probe) // 8)]
+
+    def skeleton_of(motion: BodyMotion, contact: np.ndarray | None = None) -> Skeleton:
+        labels = [] if contact is not None else list(
+            map_ordered(lambda t: label_frame(samples.points[t], reference, motion, t), contact_frames))
+        return build_skeleton(
+            motion,
+            [samples.points[t] for t in contact_frames],
+            labels,
+            occupied,
+            ref_labels,
+            sizes,
+            frames=crops,
+            contact=contact,
+        )
+
+    skeleton = skeleton_of(motion)
+    # Bodies too fast for frame-by-frame registration are tracked down the
+    # skeleton, and the joints solved again from their new motion.
+    fast = fast_bodies(templates, motion, params.tracking)
+    tracked = track_fast_bodies(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg,
+                                params.tracking, fast=fast, reference_labels=reference)
+    if tracked is not motion:
+        motion = tracked
+        skeleton = skeleton_of(motion)
+    # Thin limbs' poses, registered body by body, disagree at their joints:
+    # registered again with the joints held together, and the joints solved
+    # again from those poses (`mcubed.articulation`). The fast bodies keep the
+    # poses the tracking gave them, anchored already.
+    if params.joints != "paper":
+        articulated = register_articulated(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg,
+                                           params.articulation, engine=engine, show=show, keep=fast)
+        if articulated is not motion:
+            # The same bodies touch: only the joints are solved again.
+            motion = articulated
+            skeleton = skeleton_of(motion, contact=skeleton.contact)
+    # Renumber bodies in tree order: root first, parents before children.
+    order = np.array(skeleton.order)
+    rank = np.empty(n_bodies, dtype=np.intp)
+    rank[order] = np.arange(n_bodies)
+    skeleton = Skeleton(
+        parents=np.array([rank[p] if p >= 0 else -1 for p in skeleton.parents[order]]),
+        order=list(range(n_bodies)),
+        joints=skeleton.joints[order],
+        contact=skeleton.contact[np.ix_(order, order)],
+        joint_residuals=skeleton.joint_residuals[order],
+    )
+    motion = BodyMotion(motion.rotations[:, order], motion.translations[:, order])
+    labels = rank[ref_labels].astype(np.int16)
+    # With the joints known, voxels near a joint that both bodies' motions
+    # explain go to the side of the joint they lie on.
+    labels = refine_reference_labels(occupied, labels, motion, crops, n_bodies,
+                                     joint_planes=_joint_planes(skeleton, occupied, labels))
+    return skeleton, motion, labels, rank[bodies.body_of_path]
+
+
 def run(
     volumes: VolumeSequence,
     params: Parameters | None = None,
@@ -608,116 +750,24 @@ def _run(volumes: VolumeSequence, params: Parameters, show_progress: bool, engin
         samples = Samples([samples.points[t] for t in present], [samples.surface[t] for t in present],
                           [samples.weights[t] for t in present])
         volumes = FrameSubset(volumes, present)
-    t_count = samples.n_frames
 
     passes, found = discover_bodies(samples, params, timer, show_progress)
     start = time.perf_counter()
 
-    # Gather the final bodies' paths into one set.
-    seg_paths = [passes[b.pass_index].paths for b in found]
-    centers = np.concatenate([p.centers[:, b.paths] for p, b in zip(seg_paths, found)], axis=1)
-    paths = Paths(
-        centers=centers,
-        axes=np.concatenate([p.axes[:, b.paths] for p, b in zip(seg_paths, found)], axis=1),
-        radii=np.concatenate([p.radii[:, b.paths] for p, b in zip(seg_paths, found)], axis=1),
-        counts=np.concatenate([p.counts[:, b.paths] for p, b in zip(seg_paths, found)], axis=1),
-        errors=np.concatenate([p.errors[:, b.paths] for p, b in zip(seg_paths, found)], axis=1),
-    )
-    body_of_path = np.concatenate([np.full(len(b.paths), i) for i, b in enumerate(found)])
-    n_bodies = len(found)
+    paths, body_of_path = _found_paths(passes, found)
     # Bodies of the first frame's samples: the start of the reference labels.
     labels0 = np.full(len(samples.points[0]), -1, dtype=np.int16)
     for i, b in enumerate(found):
         labels0[b.mask0] = i
 
-    motion = body_motion(paths, body_of_path, n_bodies)
+    motion = body_motion(paths, body_of_path, len(found))
     start = timer.add("skeleton", start)
 
-    # Exact body motion: register each body's reference voxels to every frame,
-    # correct the reference labels with that motion, look for parts the
-    # identification missed, and register again.
-    reg = params.registration
-    surfaces = FrameSurfaces([p[s] for p, s in zip(samples.points, samples.surface)])
-    ref_voxels = frame_voxels(volumes.frame(0))
-    ref_occupied = ref_voxels.occupied
-    ref_surface = ref_occupied[ref_voxels.surface].astype(float)
-    ref_labels = nearest_labels(ref_occupied.astype(float), samples.points[0], labels0)
-    templates = Templates.from_labels(ref_surface, normals0, ref_labels[ref_voxels.surface],
-                                      n_bodies, reg.max_template_points)
-    motion, _ = register_sequence(templates, surfaces, motion, reg, engine=engine, show=show_progress)
-    probe = np.unique(np.linspace(0, t_count - 1, min(t_count, params.refine.probe_frames)).round().astype(int))
-    probe = [int(t) for t in probe if t != 0]
-    # Reading (and cleaning) the probe frames is independent work: threads.
-    crops = dict(zip(probe, map_ordered(lambda t: _compact_crop(volumes.frame(t)), probe)))
-    ref_labels, motion, known = refine_bodies(ref_occupied, ref_voxels.surface, normals0, ref_labels, motion,
-                                              surfaces, crops, reg, params.refine)
-    ref_labels, motion, mapping = merge_and_prune(ref_occupied, ref_voxels.surface, normals0, ref_labels,
-                                                  motion, surfaces, probe, reg, params.refine, known=known)
-    n_bodies = motion.rotations.shape[1]
-    body_of_path = mapping[np.minimum(body_of_path, len(mapping) - 1)]
-    reference = ReferenceLabels.from_points(ref_occupied, ref_labels, n_bodies)
-    templates = Templates.from_labels(ref_surface, normals0, ref_labels[ref_voxels.surface], n_bodies,
-                                      reg.max_template_points)
-    motion, residuals = register_sequence(templates, surfaces, motion, reg,
-                                          iterations=reg.refine_iterations, engine=engine,
-                                          show=show_progress)
+    bodies = register_bodies(volumes, samples, normals0, labels0, motion, body_of_path, params, engine,
+                             show_progress)
     start = timer.add("registration", start)
-
-    sizes = np.bincount(ref_labels, minlength=n_bodies)
-    contact_frames = [0] + probe[:: max(1, len(probe) // 8)]
-
-    def skeleton_of(motion: BodyMotion, contact: np.ndarray | None = None) -> Skeleton:
-        labels = [] if contact is not None else list(
-            map_ordered(lambda t: label_frame(samples.points[t], reference, motion, t), contact_frames))
-        return build_skeleton(
-            motion,
-            [samples.points[t] for t in contact_frames],
-            labels,
-            ref_occupied,
-            ref_labels,
-            sizes,
-            frames=crops,
-            contact=contact,
-        )
-
-    skeleton = skeleton_of(motion)
-    # Bodies too fast for frame-by-frame registration are tracked down the
-    # skeleton, and the joints solved again from their new motion.
-    fast = fast_bodies(templates, motion, params.tracking)
-    tracked = track_fast_bodies(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg,
-                                params.tracking, fast=fast, reference_labels=reference)
-    if tracked is not motion:
-        motion = tracked
-        skeleton = skeleton_of(motion)
-    # Thin limbs' poses, registered body by body, disagree at their joints:
-    # registered again with the joints held together, and the joints solved
-    # again from those poses (`mcubed.articulation`). The fast bodies keep the
-    # poses the tracking gave them, anchored already.
-    if params.joints != "paper":
-        articulated = register_articulated(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg,
-                                           params.articulation, engine=engine, show=show_progress, keep=fast)
-        if articulated is not motion:
-            # The same bodies touch: only the joints are solved again.
-            motion = articulated
-            skeleton = skeleton_of(motion, contact=skeleton.contact)
-    # Renumber bodies in tree order: root first, parents before children.
-    order = np.array(skeleton.order)
-    rank = np.empty(n_bodies, dtype=np.intp)
-    rank[order] = np.arange(n_bodies)
-    skeleton = Skeleton(
-        parents=np.array([rank[p] if p >= 0 else -1 for p in skeleton.parents[order]]),
-        order=list(range(n_bodies)),
-        joints=skeleton.joints[order],
-        contact=skeleton.contact[np.ix_(order, order)],
-        joint_residuals=skeleton.joint_residuals[order],
-    )
-    motion = BodyMotion(motion.rotations[:, order], motion.translations[:, order])
-    body_of_path = rank[body_of_path]
-    ref_labels = rank[ref_labels].astype(np.int16)
-    # With the joints known, voxels near a joint that both bodies' motions
-    # explain go to the side of the joint they lie on.
-    ref_labels = refine_reference_labels(ref_occupied, ref_labels, motion, crops, n_bodies,
-                                         joint_planes=_joint_planes(skeleton, ref_occupied, ref_labels))
+    skeleton, motion, ref_labels, body_of_path = articulate(bodies, samples, params, engine, show_progress)
+    ref_occupied, n_bodies = bodies.occupied, motion.rotations.shape[1]
     reference = ReferenceLabels.from_points(ref_occupied, ref_labels, n_bodies)
 
     # The skeleton moves by smoothed poses: registration noise, not motion, is
@@ -773,6 +823,19 @@ def _run(volumes: VolumeSequence, params: Parameters, show_progress: bool, engin
         parameters=params,
         missing_frames=[int(t) for t in missing],
     )
+
+
+def _found_paths(passes: list[PassResult], found: list[_Body]) -> tuple[Paths, np.ndarray]:
+    """The found bodies' ellipsoid paths gathered from their passes into one set,
+    with the body of every path."""
+    seg_paths = [passes[b.pass_index].paths for b in found]
+
+    def gather(field: str) -> np.ndarray:
+        return np.concatenate([getattr(p, field)[:, b.paths] for p, b in zip(seg_paths, found)], axis=1)
+
+    paths = Paths(centers=gather("centers"), axes=gather("axes"), radii=gather("radii"), counts=gather("counts"),
+                  errors=gather("errors"))
+    return paths, np.concatenate([np.full(len(b.paths), i) for i, b in enumerate(found)])
 
 
 def _compact_crop(volume: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
