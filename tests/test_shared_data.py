@@ -88,7 +88,7 @@ def test_skips_cleanly_without_the_shared_folder(tmp_path):
          "-k", "horse or cmu"], capture_output=True, text=True, env=env, timeout=300,
         cwd=Path(__file__).resolve().parents[1])
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert proc.stdout.count("SKIPPED") == 3 and "FAILED" not in proc.stdout, proc.stdout
+    assert proc.stdout.count("SKIPPED") == 4 and "FAILED" not in proc.stdout, proc.stdout
 
 
 @pytest.mark.skipif(not HORSE.is_file(), reason=f"needs {HORSE} (set MCUBED_SHARED_DATA)")
@@ -111,6 +111,26 @@ def test_horse_gallop_gives_a_plausible_skeleton():
                               result.voxel_labels[: result.voxel_label_offsets[1]], grid)
     print(f"mesh error {rec.bodies:.1f} per mille ({rec.n_bodies} bodies), one rigid motion {rec.rigid:.1f}")
     assert rec.bodies < rec.rigid
+
+
+@pytest.mark.skipif(not HORSE.is_file(), reason=f"needs {HORSE} (set MCUBED_SHARED_DATA)")
+def test_horse_gallop_legs_tracked_on_their_own_surface():
+    """At 128³ the galloping legs, tracked down the skeleton on the surface the
+    other bodies leave (`mcubed.tracking`), move the mesh to under half of what
+    one rigid motion leaves (31.6 against 80.7 per mille; 60.4 when the legs
+    were fitted to the whole surface)."""
+    from mcubed.evaluate import mesh_reconstruction
+    from mcubed.mesh_files import load_mesh_sequence, mesh_sequence_volumes
+
+    mesh = load_mesh_sequence(HORSE)
+    occupancy, grid = mesh_sequence_volumes(mesh.vertices, mesh.faces, resolution=128, fps=mesh.fps, up=1)
+    result = run(VolumeSequence.from_array(occupancy, grid, source=HORSE), Parameters())
+    rec = mesh_reconstruction(mesh.vertices, result.body_transforms, np.argwhere(occupancy[0]),
+                              result.voxel_labels[: result.voxel_label_offsets[1]], grid)
+    print(f"\nhorse gallop 128³: mesh error {rec.bodies:.1f} per mille ({rec.n_bodies} bodies), "
+          f"one rigid motion {rec.rigid:.1f}")
+    assert rec.n_bodies >= 7
+    assert rec.bodies < 0.5 * rec.rigid
 
 
 @pytest.fixture(scope="module")
