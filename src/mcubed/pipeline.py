@@ -555,23 +555,42 @@ def _components(points: np.ndarray, labels: np.ndarray, ids: np.ndarray) -> list
 
 
 @dataclass
-class _Bodies:
-    """The bodies between registration and the skeleton: reference-frame voxels,
-    their labels and every frame's poses (`register_bodies`)."""
+class RegisteredBodies:
+    """The bodies between registration and the skeleton (`register_bodies`).
 
-    occupied: np.ndarray  # [M, 3] int: the reference frame's occupied voxels
-    labels: np.ndarray  # [M] int: their bodies
+    Attributes
+    ----------
+    occupied : ndarray [M, 3] int
+        The reference frame's occupied voxels.
+    labels : ndarray [M] int
+        Their bodies.
+    motion : BodyMotion
+        Every frame's pose of every body.
+    templates : Templates
+        The bodies' surface voxels, as registered.
+    surfaces : FrameSurfaces
+        Every frame's surface voxels.
+    probe : list of int
+        The frames the refinement tested in.
+    crops : dict of int to (lo, crop)
+        Those frames' occupancy (`_compact_crop`).
+    body_of_path : ndarray [P] int
+        Body of every ellipsoid path.
+    """
+
+    occupied: np.ndarray
+    labels: np.ndarray
     motion: BodyMotion
     templates: Templates
     surfaces: FrameSurfaces
-    probe: list[int]  # frames the refinement tested in
-    crops: dict  # the probe frames' occupied voxels (`_compact_crop`)
-    body_of_path: np.ndarray  # [P] int: body of every ellipsoid path
+    probe: list[int]
+    crops: dict
+    body_of_path: np.ndarray
 
 
 def register_bodies(volumes: WorkingVolumes, samples: Samples, normals0: np.ndarray, labels0: np.ndarray,
                     motion: BodyMotion, body_of_path: np.ndarray, params: Parameters, engine: Engine,
-                    show: bool) -> _Bodies:
+                    show: bool) -> RegisteredBodies:
     """Exact body motion: register each body's reference voxels to every frame,
     correct the reference labels with that motion, look for parts the
     identification missed, and register again.
@@ -615,10 +634,10 @@ def register_bodies(volumes: WorkingVolumes, samples: Samples, normals0: np.ndar
                                       motion.rotations.shape[1], reg.max_template_points)
     motion, _ = register_sequence(templates, surfaces, motion, reg, iterations=reg.refine_iterations,
                                   engine=engine, show=show)
-    return _Bodies(occupied, labels, motion, templates, surfaces, probe, crops, body_of_path)
+    return RegisteredBodies(occupied, labels, motion, templates, surfaces, probe, crops, body_of_path)
 
 
-def articulate(bodies: _Bodies, samples: Samples, params: Parameters, engine: Engine,
+def articulate(bodies: RegisteredBodies, samples: Samples, params: Parameters, engine: Engine,
                show: bool) -> tuple[Skeleton, BodyMotion, np.ndarray, np.ndarray]:
     """Step 4 on the registered bodies: the skeleton, the fast bodies tracked down
     it, the articulated registration, and the bodies renumbered in tree order.
