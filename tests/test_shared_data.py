@@ -116,9 +116,10 @@ def test_horse_gallop_gives_a_plausible_skeleton():
 @pytest.mark.skipif(not HORSE.is_file(), reason=f"needs {HORSE} (set MCUBED_SHARED_DATA)")
 def test_horse_gallop_legs_tracked_on_their_own_surface():
     """At 128³ the galloping legs, tracked down the skeleton on the surface the
-    other bodies leave (`mcubed.tracking`), move the mesh to under half of what
-    one rigid motion leaves (31.6 against 80.7 per mille; 60.4 when the legs
-    were fitted to the whole surface)."""
+    other bodies leave, from joints solved again without the anchor
+    (`mcubed.tracking`), move the mesh to 29.0 per mille against one rigid
+    motion's 80.7 (31.6 from the first joints, 60.4 when the legs were fitted
+    to the whole surface)."""
     from mcubed.evaluate import mesh_reconstruction
     from mcubed.mesh_files import load_mesh_sequence, mesh_sequence_volumes
 
@@ -130,7 +131,7 @@ def test_horse_gallop_legs_tracked_on_their_own_surface():
     print(f"\nhorse gallop 128³: mesh error {rec.bodies:.1f} per mille ({rec.n_bodies} bodies), "
           f"one rigid motion {rec.rigid:.1f}")
     assert rec.n_bodies >= 7
-    assert rec.bodies < 0.5 * rec.rigid
+    assert rec.bodies < 0.38 * rec.rigid  # 30.7: the first joints' 31.6 would fail
 
 
 @pytest.fixture(scope="module")

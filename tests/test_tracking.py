@@ -8,7 +8,7 @@ from analytic import pivot_scene_surfaces, rotation_angle_deg
 from mcubed.bodies import BodyMotion
 from mcubed.labelling import ReferenceLabels
 from mcubed.registration import FrameSurfaces, RegistrationParameters, Templates
-from mcubed.tracking import TrackingParameters, fast_bodies, track_fast_bodies
+from mcubed.tracking import TrackingParameters, fast_bodies, track_fast_bodies, tracking_fit
 from mcubed.surface import frame_voxels
 
 SHAPE = (80, 80, 40)
@@ -52,6 +52,12 @@ def test_a_paddle_swinging_faster_than_registration_follows_is_tracked():
         true_tip = truth[t] @ [30.0, 0.0, 0.0] + PIVOT
         assert np.linalg.norm(tip - true_tip) < 1.5, t
     assert np.array_equal(tracked.rotations[:, 0], lagging.rotations[:, 0])  # the root is not touched
+    # The tracking's own score: the tracked poses leave less of the paddle off
+    # the surface than the lagging ones; a motion without moving bodies scores 0.
+    moving = np.array([False, True])
+    fit = tracking_fit(templates, surfaces, tracked, moving, RegistrationParameters(), params)
+    assert fit < 0.05 < tracking_fit(templates, surfaces, lagging, moving, RegistrationParameters(), params)
+    assert tracking_fit(templates, surfaces, tracked, np.zeros(2, bool), RegistrationParameters(), params) == 0.0
 
 
 def test_slow_bodies_are_left_alone():

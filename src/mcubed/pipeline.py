@@ -87,7 +87,7 @@ from .skeleton import (
 )
 from .smoothing import smooth_motion
 from .surface import frame_voxels, occupancy_crop, occupied_voxels
-from .tracking import TrackingParameters, fast_bodies, track_fast_bodies
+from .tracking import TrackingParameters, fast_bodies, track_fast_bodies, tracking_fit
 from .volumes import Grid, VolumeSequence
 
 #: What runs the per-frame stages (`mcubed.parallel`).
@@ -679,6 +679,23 @@ def articulate(bodies: RegisteredBodies, samples: Samples, params: Parameters, e
     fast = fast_bodies(templates, motion, params.tracking)
     tracked = track_fast_bodies(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg,
                                 params.tracking, fast=fast, reference_labels=reference)
+    moving = fast & (skeleton.parents >= 0)
+    fit = tracking_fit(templates, surfaces, tracked, moving, reg, params.tracking, reference) \
+        if tracked is not motion and params.tracking.free_joints else 0.0
+    if fit > params.tracking.refit_above:
+        # Those joints were solved from registered poses that the fast bodies'
+        # fits had lost, and tracking anchored at them keeps them where they
+        # are. Solved from a tracking without the anchor instead, they are
+        # tracked from again, and that is kept where it fits the surface better.
+        free = track_fast_bodies(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg,
+                                 replace(params.tracking, anchor_weight=0.0), fast=fast, reference_labels=reference)
+        retry = skeleton_of(free)
+        moved = np.linalg.norm(retry.joints - skeleton.joints, axis=1)[moving]
+        if np.array_equal(retry.parents, skeleton.parents) and moved.max() > params.tracking.joint_move:
+            again = track_fast_bodies(templates, surfaces, motion, retry.parents, retry.joints, reg,
+                                      params.tracking, fast=fast, reference_labels=reference)
+            if tracking_fit(templates, surfaces, again, moving, reg, params.tracking, reference) < fit:
+                tracked = again
     if tracked is not motion:
         motion = tracked
         skeleton = skeleton_of(motion)

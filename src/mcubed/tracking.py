@@ -24,6 +24,17 @@ otherwise settles as well on the torso's side or on the next leg, whose
 surface is as near as its own; on the horse at 128³ this brought the mesh
 error from 60.4 to 31.6 ‰ (radius 0.5: 54.8, 2: 42.9).
 
+The joints the fast bodies hang from were solved from their registered poses,
+which had lost them, and a tracking anchored at a joint keeps it where it is.
+With ``free_joints``, where the tracking leaves more than ``refit_above`` of
+the fast bodies' templates off the surface (`tracking_fit`), the pipeline
+tracks them once more without the anchor, solves their joints from that
+motion, and where one moved by more than ``joint_move`` voxels tracks them
+again, anchored at the new joints, keeping whichever of the two anchored
+trackings fits better. On the horse at 112³ and 128³ this gave 64.7 → 56.8 and
+31.6 → 29.0 ‰ (one leg's joint moved 8.7 voxels); the CMU walk (0.03 off the
+surface) and the quadruped's fast leg (0.01 to 0.02) are left as they were.
+
 A body is fast when its centre moves, in a tenth of the frames or more, by more
 than ``fast_step`` times its thickness (twice the middle standard deviation of
 its template points): ICP's reach is about a body's thickness. The horse's
@@ -79,6 +90,18 @@ class TrackingParameters:
         Voxels: a frame's surface points within this distance of the other
         bodies' reference voxels, carried by their poses, are left out of the
         fast bodies' target (0 keeps every point).
+    free_joints : bool
+        Solve the fast bodies' joints again from a tracking without the joint
+        anchor, track again from those joints, and keep that when it fits
+        better (`mcubed.pipeline.articulate`).
+    refit_above : float
+        The joints are only solved again where the tracking leaves more than
+        this fraction of the fast bodies' templates off the surface
+        (`tracking_fit`: the built-in quadruped's one fast leg 0.01 to 0.02,
+        the CMU walk 0.03, the horse 0.26 to 0.30).
+    joint_move : float
+        Voxels: the tracking from the joints solved again is only tried when
+        one of them moved farther than this (less is within the joints' noise).
     """
 
     enabled: bool = True
@@ -88,6 +111,9 @@ class TrackingParameters:
     iterations: int = 4
     accept: float = 0.05
     exclusive_radius: float = 1.0
+    free_joints: bool = True
+    refit_above: float = 0.1
+    joint_move: float = 1.5
 
 
 def fast_bodies(templates: Templates, motion: BodyMotion, params: TrackingParameters) -> np.ndarray:
@@ -123,6 +149,54 @@ def _best_start(templates: Templates, tree, starts: list[np.ndarray], joints: np
         better = score < best
         best_r[better], best_t[better], best[better] = r[better], tr[better], score[better]
     return best_r, best_t, best
+
+
+def _target_tree(surfaces: FrameSurfaces, t: int, reference_labels: ReferenceLabels | None,
+                 rotations: np.ndarray, translations: np.ndarray, slow: np.ndarray, radius: float) -> SurfaceTree:
+    """Frame ``t``'s surface that the fast bodies are fitted to: all of it, or,
+    with reference labels, what the ``slow`` bodies (at these poses) leave."""
+    tree = surfaces.tree(t)
+    if reference_labels is None or radius <= 0:
+        return tree
+    # A leg's template otherwise settles on the torso or on the next leg, whose
+    # surface is as close as its own.
+    pts = surfaces.points[t].astype(float)
+    free = ~explained(pts, reference_labels, rotations, translations, slow, radius)
+    return SurfaceTree(pts[free]) if free.any() else tree
+
+
+def tracking_fit(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotion, fast: np.ndarray,
+                 reg: RegistrationParameters, params: TrackingParameters,
+                 reference_labels: ReferenceLabels | None = None) -> float:
+    """How well the fast bodies' poses fit: the fraction of their template points
+    off the surface they are tracked on, averaged over bodies and frames (the
+    tracking's own score, `track_fast_bodies`).
+
+    Parameters
+    ----------
+    templates : Templates
+    surfaces : FrameSurfaces
+    motion : BodyMotion
+    fast : ndarray [B] bool
+        The bodies to score (the others are the slow ones, whose surface is
+        taken out with ``reference_labels``).
+    reg : RegistrationParameters
+    params : TrackingParameters
+    reference_labels : ReferenceLabels, optional
+
+    Returns
+    -------
+    float
+        0 when no body is fast or no frame has voxels.
+    """
+    ids = np.flatnonzero(fast)
+    slow = np.flatnonzero(~fast)
+    sub = templates.take(ids)
+    scores = [outlier_fraction(sub, _target_tree(surfaces, t, reference_labels, motion.rotations[t],
+                                                 motion.translations[t], slow, params.exclusive_radius),
+                               motion.rotations[t, ids], motion.translations[t, ids], reg.min_trim_voxels)
+              for t in range(motion.n_frames) if len(surfaces.points[t])]
+    return float(np.mean(scores)) if ids.size and scores else 0.0
 
 
 def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotion,
@@ -175,14 +249,7 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
         before = prev - 1 if t > reference else prev + 1
         if len(surfaces.points[t]) == 0:
             continue
-        tree = surfaces.tree(t)
-        if reference_labels is not None and params.exclusive_radius > 0:
-            # A leg's template otherwise settles on the torso or on the next
-            # leg, whose surface is as close as its own.
-            pts = surfaces.points[t].astype(float)
-            free = ~explained(pts, reference_labels, rot[t], trans[t], slow, params.exclusive_radius)
-            if free.any():
-                tree = SurfaceTree(pts[free])
+        tree = _target_tree(surfaces, t, reference_labels, rot[t], trans[t], slow, params.exclusive_radius)
         for level in levels:
             ids = level[fast[level]]
             if not ids.size:
