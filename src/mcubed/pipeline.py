@@ -27,6 +27,7 @@ bounded by the samples, not the volumes.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -677,25 +678,7 @@ def articulate(bodies: RegisteredBodies, samples: Samples, params: Parameters, e
     # Bodies too fast for frame-by-frame registration are tracked down the
     # skeleton, and the joints solved again from their new motion.
     fast = fast_bodies(templates, motion, params.tracking)
-    tracked = track_fast_bodies(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg,
-                                params.tracking, fast=fast, reference_labels=reference)
-    moving = fast & (skeleton.parents >= 0)
-    fit = tracking_fit(templates, surfaces, tracked, moving, reg, params.tracking, reference) \
-        if tracked is not motion and params.tracking.free_joints else 0.0
-    if fit > params.tracking.refit_above:
-        # Those joints were solved from registered poses that the fast bodies'
-        # fits had lost, and tracking anchored at them keeps them where they
-        # are. Solved from a tracking without the anchor instead, they are
-        # tracked from again, and that is kept where it fits the surface better.
-        free = track_fast_bodies(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg,
-                                 replace(params.tracking, anchor_weight=0.0), fast=fast, reference_labels=reference)
-        retry = skeleton_of(free)
-        moved = np.linalg.norm(retry.joints - skeleton.joints, axis=1)[moving]
-        if np.array_equal(retry.parents, skeleton.parents) and moved.max() > params.tracking.joint_move:
-            again = track_fast_bodies(templates, surfaces, motion, retry.parents, retry.joints, reg,
-                                      params.tracking, fast=fast, reference_labels=reference)
-            if tracking_fit(templates, surfaces, again, moving, reg, params.tracking, reference) < fit:
-                tracked = again
+    tracked = _track_fast(templates, surfaces, motion, skeleton, skeleton_of, fast, reference, params)
     if tracked is not motion:
         motion = tracked
         skeleton = skeleton_of(motion)
@@ -728,6 +711,38 @@ def articulate(bodies: RegisteredBodies, samples: Samples, params: Parameters, e
     labels = refine_reference_labels(occupied, labels, motion, crops, n_bodies,
                                      joint_planes=_joint_planes(skeleton, occupied, labels))
     return skeleton, motion, labels, rank[bodies.body_of_path]
+
+
+def _track_fast(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotion, skeleton: Skeleton,
+                skeleton_of: Callable[[BodyMotion], Skeleton], fast: np.ndarray, reference: ReferenceLabels,
+                params: Parameters) -> BodyMotion:
+    """The fast bodies tracked down the skeleton (`mcubed.tracking`); the same
+    ``motion`` when none is fast.
+
+    Where the tracking fits poorly, their joints are solved again from a
+    tracking without the joint anchor (``skeleton_of`` of that motion), and the
+    tracking from those joints is kept if it fits better.
+    """
+    reg, tracking = params.registration, params.tracking
+    tracked = track_fast_bodies(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg, tracking,
+                                fast=fast, reference_labels=reference)
+    if tracked is motion or not tracking.free_joints:
+        return tracked
+    moving = fast & (skeleton.parents >= 0)
+    fit = tracking_fit(templates, surfaces, tracked, moving, reg, tracking, reference)
+    if fit <= tracking.refit_above:
+        return tracked
+    # Those joints were solved from registered poses that the fast bodies' fits
+    # had lost, and a tracking anchored at them keeps them where they are.
+    free = track_fast_bodies(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg,
+                             replace(tracking, anchor_weight=0.0), fast=fast, reference_labels=reference)
+    retry = skeleton_of(free)
+    moved = np.linalg.norm(retry.joints - skeleton.joints, axis=1)[moving]
+    if not np.array_equal(retry.parents, skeleton.parents) or moved.max() <= tracking.joint_move:
+        return tracked
+    again = track_fast_bodies(templates, surfaces, motion, retry.parents, retry.joints, reg, tracking,
+                              fast=fast, reference_labels=reference)
+    return again if tracking_fit(templates, surfaces, again, moving, reg, tracking, reference) < fit else tracked
 
 
 def run(
