@@ -190,13 +190,15 @@ def tracking_fit(templates: Templates, surfaces: FrameSurfaces, motion: BodyMoti
         0 when no body is fast or no frame has voxels.
     """
     ids = np.flatnonzero(fast)
+    if not ids.size:
+        return 0.0
     slow = np.flatnonzero(~fast)
     sub = templates.take(ids)
     scores = [outlier_fraction(sub, _target_tree(surfaces, t, reference_labels, motion.rotations[t],
                                                  motion.translations[t], slow, params.exclusive_radius),
                                motion.rotations[t, ids], motion.translations[t, ids], reg.min_trim_voxels)
               for t in range(motion.n_frames) if len(surfaces.points[t])]
-    return float(np.mean(scores)) if ids.size and scores else 0.0
+    return float(np.mean(scores)) if scores else 0.0
 
 
 def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotion,
