@@ -93,7 +93,7 @@ class TrackingParameters:
     free_joints : bool
         Solve the fast bodies' joints again from a tracking without the joint
         anchor, track again from those joints, and keep that when it fits
-        better (`mcubed.pipeline.articulate`).
+        better (`mcubed.pipeline._track_fast`).
     refit_above : float
         The joints are only solved again where the tracking leaves more than
         this fraction of the fast bodies' templates off the surface
