@@ -122,6 +122,22 @@ def test_processes_keep_order_and_stop_early():
     assert not multiprocessing.active_children()
 
 
+def test_batches_shrink_towards_the_end_and_cover_every_item_once():
+    import multiprocessing
+
+    from mcubed.parallel import _Batches
+
+    ctx = multiprocessing.get_context()
+    for n_items, size, processes in ((90, 8, 2), (7, 8, 4), (1000, 8, 3), (1, 1, 2)):
+        bounds = _Batches(ctx, list(range(n_items)), size, window=8, processes=processes).bounds
+        sizes = np.diff(bounds)
+        assert bounds[0] == 0 and bounds[-1] == n_items
+        assert np.all(sizes >= 1) and np.all(sizes <= size) and np.all(np.diff(sizes) <= 0)
+        assert sizes[-1] == 1  # the last batches are single items
+    # One item per batch where asked (a few long tasks).
+    assert list(Processes(2).map(_scaled, range(5), batch=1, factor=2)) == [0, 2, 4, 6, 8]
+
+
 def _scaled(item, factor):
     return item * factor
 

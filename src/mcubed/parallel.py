@@ -132,10 +132,11 @@ class Threads:
         self.workers = workers
 
     def map(self, fn: Callable[..., R], items: Iterable[Any], gil_bound: bool = False,
-            **shared: Any) -> Iterator[R]:
-        """``fn(item, **shared)`` for each item, in order."""
+            batch: int | None = None, **shared: Any) -> Iterator[R]:
+        """``fn(item, **shared)`` for each item, in order (``batch``: items per
+        batch where they go to processes, see `Processes.map`)."""
         if gil_bound and Processes.available():
-            return Processes(self.workers).map(fn, items, **shared)
+            return Processes(self.workers).map(fn, items, batch=batch, **shared)
         return map_ordered(partial(fn, **shared), items, self.workers)
 
     def close(self) -> None:
@@ -157,13 +158,24 @@ class _Batches:
     """The batches of one `Processes.map`, handed out one at a time to
     whichever process (a forked worker or the calling one) asks next.
 
+    Batches hold ``size`` items, fewer towards the end (half of what is left
+    per process, as in guided scheduling), so the processes run out of work at
+    about the same time instead of one finishing a whole last batch while the
+    others wait: the quadruped's surface stage on 2 workers ran 1.49× faster
+    than serially that way, 1.38× with batches of 4 to the end
+    (``benchmarks/bench_workers.py``, 2026-12-15).
+
     ``slots`` bounds the batches the workers have computed and the caller not
     yet taken, so a long sequence never has more than a few frames' results
     waiting in memory."""
 
-    def __init__(self, ctx, items: list, size: int, window: int):
-        self.items, self.size, self.window = items, size, window
-        self.count = (len(items) + size - 1) // size
+    def __init__(self, ctx, items: list, size: int, window: int, processes: int):
+        self.items, self.window = items, window
+        self.bounds = [0]
+        while self.bounds[-1] < len(items):
+            left = len(items) - self.bounds[-1]
+            self.bounds.append(self.bounds[-1] + max(1, min(size, left // (2 * processes))))
+        self.count = len(self.bounds) - 1
         self._next = ctx.RawValue("q", 0)
         self._lock = ctx.Lock()
         self.slots = ctx.Semaphore(window)
@@ -179,7 +191,7 @@ class _Batches:
         return k
 
     def run(self, fn: Callable[..., R], k: int, shared: dict) -> list:
-        return [fn(item, **shared) for item in self.items[k * self.size:(k + 1) * self.size]]
+        return [fn(item, **shared) for item in self.items[self.bounds[k]:self.bounds[k + 1]]]
 
     def close(self, workers: int) -> None:
         """Hand out nothing more; wake the ``workers`` that may wait for a slot."""
@@ -253,8 +265,9 @@ class Processes:
         return "fork" in multiprocessing.get_all_start_methods()
 
     def map(self, fn: Callable[..., R], items: Iterable[Any], gil_bound: bool = False,
-            **shared: Any) -> Iterator[R]:
-        """``fn(item, **shared)`` for each item, in order."""
+            batch: int | None = None, **shared: Any) -> Iterator[R]:
+        """``fn(item, **shared)`` for each item, in order, handed out ``batch``
+        items at a time (default `Processes.batch`; 1 for a few long tasks)."""
         n = _count(self.workers)
         if n == 1 or not self.available():
             yield from map_ordered(partial(fn, **shared), items, n)
@@ -263,7 +276,7 @@ class Processes:
         if _FORK_SHARED:
             raise RuntimeError("Processes.map does not nest")
         ctx = multiprocessing.get_context("fork")
-        batches = _Batches(ctx, list(items), self.batch, window=4 * n)
+        batches = _Batches(ctx, list(items), batch or self.batch, window=4 * n, processes=n)
         _FORK_SHARED = shared
         try:
             workers = [ctx.Process(target=_worker, args=(fn, batches), daemon=True) for _ in range(n - 1)]
@@ -383,10 +396,10 @@ class DaskEngine:
             raise EngineError(f"cannot reach the dask scheduler at {address}: {exc}") from None
 
     def map(self, fn: Callable[..., R], items: Iterable[Any], gil_bound: bool = False,
-            **shared: Any) -> Iterator[R]:
+            batch: int | None = None, **shared: Any) -> Iterator[R]:
         """``fn(item, **shared)`` for each item on the cluster, in order, with a
-        bounded number of tasks in flight (``gil_bound`` makes no difference
-        there: every worker is a process)."""
+        bounded number of tasks in flight (``gil_bound`` and ``batch`` make no
+        difference there: every worker is a process, every item a task)."""
         from distributed import KilledWorker
 
         # Each object as one piece (`scatter` would send a list or a dict
