@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from analytic import axis_angle, rotation_angle_deg
@@ -214,3 +216,45 @@ def test_trees_built_ahead_are_kept_and_answer_as_built_on_demand():
         d1, i1 = ahead.tree(t).query(queries)
         d2, i2 = on_demand.tree(t).query(queries)
         assert np.array_equal(d1, d2) and np.array_equal(i1, i2)
+
+
+def test_repair_bridges_a_run_of_bad_starts_across_stretch_cuts(one_body, monkeypatch):
+    """Frames whose starting poses are far off are registered again from their
+    neighbours' poses; a run of them across the cuts between stretches is still
+    bridged, and the result is the same on any engine."""
+    from mcubed import registration
+    from mcubed.parallel import Processes, Threads
+
+    monkeypatch.setattr(registration, "_REPAIR_STRETCH", 5)
+    tpl, pts = one_body
+    n = 16
+    truth_t = np.array([[0.6 * k, -0.4 * k, 0.3 * k] for k in range(n)])
+    targets = []
+    for shift in truth_t:
+        fv = frame_voxels(_voxelise([(np.eye(3), shift, (0, 0, 0))]))
+        targets.append(fv.occupied[fv.surface].astype(float))
+    surfaces = FrameSurfaces(targets)
+    eye = np.tile(np.eye(3), (n, 1, 1, 1))
+    params = RegistrationParameters(iterations=4)
+    # What each frame gives from its true pose, and from far-off starts in a run
+    # across the cut after frame 5 (stretches of 5 frames from frame 1).
+    good, good_res = register_sequence(tpl, surfaces, BodyMotion(eye, truth_t[:, None]), params)
+    bad = np.arange(4, 9)
+    start_r, start_t = eye.copy(), truth_t[:, None].copy()
+    start_r[bad] = axis_angle([0.3, 0.2, 1.0], 50.0)
+    start_t[bad] += [6.0, -5.0, 4.0]
+    start = BodyMotion(start_r, start_t)
+
+    def error(motion):
+        return np.array([_point_error(motion.rotations[k, 0], motion.translations[k, 0],
+                                      good.rotations[k, 0], good.translations[k, 0], pts) for k in range(n)])
+
+    unrepaired, res0 = register_sequence(tpl, surfaces, start, replace(params, repair_factor=0))
+    assert np.all(error(unrepaired)[bad] > 5.0) and np.all(res0[bad] > 3 * good_res[bad])
+    results = [register_sequence(tpl, surfaces, start, params, engine=engine)
+               for engine in (Threads(1), Processes(2))]
+    for motion, residuals in results:
+        assert error(motion).max() < 0.5
+        assert np.all(residuals[bad] < 1.2 * good_res[bad])
+    assert np.array_equal(results[0][0].translations, results[1][0].translations)
+    assert np.array_equal(results[0][1], results[1][1])

@@ -402,7 +402,7 @@ def register_sequence(
     for t, (r, tr, rs) in zip(frames, done):
         rot[t], trans[t], res[t] = r, tr, rs
     if params.repair_factor > 0:
-        _repair(templates, surfaces, rot, trans, res, frames, params)
+        _repair(templates, surfaces, rot, trans, res, frames, params, engine)
     return BodyMotion(rot, trans), res
 
 
@@ -414,7 +414,7 @@ def _register_one(t: int, templates: Templates, surfaces: FrameSurfaces, rotatio
 
 
 def _repair(templates: Templates, surfaces: FrameSurfaces, rot: np.ndarray, trans: np.ndarray,
-            res: np.ndarray, frames: list[int], params: RegistrationParameters) -> None:
+            res: np.ndarray, frames: list[int], params: RegistrationParameters, engine=None) -> None:
     """Re-register, from the neighbouring frames' poses, the bodies whose fit in a
     frame is far worse than in most frames (in place).
 
@@ -424,19 +424,55 @@ def _repair(templates: Templates, surfaces: FrameSurfaces, rot: np.ndarray, tran
     Sweeping forward and then backward, such a pose is replaced by the one
     registered from the previous (next) frame's pose, when that fits better, so
     a run of bad frames is bridged from either end.
+
+    A sweep is a chain, frame after frame, so it is cut into stretches of
+    ``_REPAIR_STRETCH`` frames that run side by side, each from the poses its
+    first frame had before the sweep (the stretches are fixed, so the result
+    does not depend on the workers). A run of bad frames across a cut is
+    still bridged, from its start forward and from its end backward.
     """
     if len(frames) < 3:
         return
     typical = np.median(res[frames], axis=0)
     limit = params.repair_factor * np.maximum(typical, 1e-6)
     for sweep in (frames, frames[::-1]):
-        for prev, t in zip(sweep[:-1], sweep[1:]):
-            bad = res[t] > limit
-            if not bad.any() or np.all(res[prev][bad] > limit[bad]):
-                continue
-            ids = np.flatnonzero(bad)
-            r, tr, rs = register_frame(templates.take(ids), surfaces.tree(t), rot[prev][ids],
-                                       trans[prev][ids], params)
-            better = rs < res[t][ids]
-            ids = ids[better]
-            rot[t][ids], trans[t][ids], res[t][ids] = r[better], tr[better], rs[better]
+        # Each stretch with the frame before it, whose pose it starts from.
+        stretches = [sweep[s - 1:s + _REPAIR_STRETCH] for s in range(1, len(sweep), _REPAIR_STRETCH)]
+        # Where few bodies are bad the sweep costs less than starting workers.
+        few = np.count_nonzero(res[sweep] > limit) < _REPAIR_IN_PROCESS
+        run = Threads(1) if few else (engine or Threads())
+        done = run.map(_repair_stretch, stretches, gil_bound=True, batch=1, templates=templates,
+                       surfaces=surfaces, rotations=rot, translations=trans, residuals=res,
+                       limit=limit, params=params)
+        for stretch, (r, tr, rs) in zip(stretches, list(done)):
+            rot[stretch[1:]], trans[stretch[1:]], res[stretch[1:]] = r, tr, rs
+
+
+#: Frames per stretch of a repair sweep. Each cut can change the result (a chain
+#: restarts there), so stretches are long: on the built-in subjects, 48 gave
+#: the serial sweep's results or better over seeds 0-2, 16-32 and 64 worse
+#: ones on the quadruped (``benchmarks/bench_pipeline.py --seeds 0,1,2``).
+_REPAIR_STRETCH = 48
+#: Bad (frame, body) pairs below which a sweep runs in this process.
+_REPAIR_IN_PROCESS = 64
+
+
+@stage_task("registration")
+def _repair_stretch(stretch: list[int], templates: Templates, surfaces: FrameSurfaces,
+                    rotations: np.ndarray, translations: np.ndarray, residuals: np.ndarray,
+                    limit: np.ndarray, params: RegistrationParameters):
+    """One stretch of a `_repair` sweep: frames ``stretch[1:]`` in order, each from
+    the one before (the residuals and poses [T, B] are the sweep's starting
+    ones); their new poses and residuals."""
+    rot, trans, res = rotations[stretch].copy(), translations[stretch].copy(), residuals[stretch].copy()
+    for i in range(1, len(stretch)):
+        bad = res[i] > limit
+        if not bad.any() or np.all(res[i - 1][bad] > limit[bad]):
+            continue
+        ids = np.flatnonzero(bad)
+        r, tr, rs = register_frame(templates.take(ids), surfaces.tree(stretch[i]), rot[i - 1][ids],
+                                   trans[i - 1][ids], params)
+        better = rs < res[i][ids]
+        ids = ids[better]
+        rot[i][ids], trans[i][ids], res[i][ids] = r[better], tr[better], rs[better]
+    return rot[1:], trans[1:], res[1:]
