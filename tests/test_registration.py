@@ -218,14 +218,13 @@ def test_trees_built_ahead_are_kept_and_answer_as_built_on_demand():
         assert np.array_equal(d1, d2) and np.array_equal(i1, i2)
 
 
-def test_repair_bridges_a_run_of_bad_starts_across_stretch_cuts(one_body, monkeypatch):
+def test_repair_bridges_a_run_of_bad_starts_the_same_in_stretches(one_body, monkeypatch):
     """Frames whose starting poses are far off are registered again from their
-    neighbours' poses; a run of them across the cuts between stretches is still
-    bridged, and the result is the same on any engine."""
+    neighbours' poses; cut into stretches run side by side, the sweeps give the
+    one-chain result bit for bit, on any engine."""
     from mcubed import registration
     from mcubed.parallel import Processes, Threads
 
-    monkeypatch.setattr(registration, "_REPAIR_STRETCH", 5)
     tpl, pts = one_body
     n = 16
     truth_t = np.array([[0.6 * k, -0.4 * k, 0.3 * k] for k in range(n)])
@@ -236,8 +235,7 @@ def test_repair_bridges_a_run_of_bad_starts_across_stretch_cuts(one_body, monkey
     surfaces = FrameSurfaces(targets)
     eye = np.tile(np.eye(3), (n, 1, 1, 1))
     params = RegistrationParameters(iterations=4)
-    # What each frame gives from its true pose, and from far-off starts in a run
-    # across the cut after frame 5 (stretches of 5 frames from frame 1).
+    # What each frame gives from its true pose, and from far-off starts in a run.
     good, good_res = register_sequence(tpl, surfaces, BodyMotion(eye, truth_t[:, None]), params)
     bad = np.arange(4, 9)
     start_r, start_t = eye.copy(), truth_t[:, None].copy()
@@ -251,10 +249,31 @@ def test_repair_bridges_a_run_of_bad_starts_across_stretch_cuts(one_body, monkey
 
     unrepaired, res0 = register_sequence(tpl, surfaces, start, replace(params, repair_factor=0))
     assert np.all(error(unrepaired)[bad] > 5.0) and np.all(res0[bad] > 3 * good_res[bad])
-    results = [register_sequence(tpl, surfaces, start, params, engine=engine)
-               for engine in (Threads(1), Processes(2))]
+    results = []
+    for length, engine in ((10**6, Threads(1)), (3, Threads(1)), (3, Processes(2))):
+        monkeypatch.setattr(registration, "_REPAIR_STRETCH", length)
+        monkeypatch.setattr(registration, "_REPAIR_IN_PROCESS", 0)  # on the engine, however few
+        results.append(register_sequence(tpl, surfaces, start, params, engine=engine))
     for motion, residuals in results:
         assert error(motion).max() < 0.5
         assert np.all(residuals[bad] < 1.2 * good_res[bad])
-    assert np.array_equal(results[0][0].translations, results[1][0].translations)
-    assert np.array_equal(results[0][1], results[1][1])
+    for motion, residuals in results[1:]:
+        assert np.array_equal(motion.translations, results[0][0].translations)
+        assert np.array_equal(motion.rotations, results[0][0].rotations)
+        assert np.array_equal(residuals, results[0][1])
+
+
+def test_repair_stretches_start_only_where_the_history_cannot_matter():
+    from mcubed.registration import _stretch_starts
+
+    bad = np.zeros((20, 2), bool)
+    bad[3:9, 0] = True  # body 0 bad in frames 3-8: no cut inside
+    bad[8:12, 1] = True  # body 1 takes over at 8 and runs to 11
+    bad[15, 1] = True
+    starts = _stretch_starts(bad, 4)
+    assert starts[0] == 1 and starts == sorted(set(starts))
+    for s in starts[1:]:
+        assert not (bad[s] & bad[s - 1]).any()
+    assert not set(starts) & set(range(4, 12))
+    assert _stretch_starts(np.ones((20, 1), bool), 4) == [1]  # never a cut: one stretch
+    assert _stretch_starts(bad, 10**6) == [1]

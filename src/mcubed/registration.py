@@ -425,11 +425,10 @@ def _repair(templates: Templates, surfaces: FrameSurfaces, rot: np.ndarray, tran
     registered from the previous (next) frame's pose, when that fits better, so
     a run of bad frames is bridged from either end.
 
-    A sweep is a chain, frame after frame, so it is cut into stretches of
-    ``_REPAIR_STRETCH`` frames that run side by side, each from the poses its
-    first frame had before the sweep (the stretches are fixed, so the result
-    does not depend on the workers). A run of bad frames across a cut is
-    still bridged, from its start forward and from its end backward.
+    A sweep is a chain, frame after frame, but it can be cut where a frame's
+    bad bodies were all good in the frame before (`_stretch_starts`): the
+    stretches between such cuts run side by side and give the serial sweep's
+    result bit for bit, on any number of workers.
     """
     if len(frames) < 3:
         return
@@ -437,7 +436,8 @@ def _repair(templates: Templates, surfaces: FrameSurfaces, rot: np.ndarray, tran
     limit = params.repair_factor * np.maximum(typical, 1e-6)
     for sweep in (frames, frames[::-1]):
         # Each stretch with the frame before it, whose pose it starts from.
-        stretches = [sweep[s - 1:s + _REPAIR_STRETCH] for s in range(1, len(sweep), _REPAIR_STRETCH)]
+        starts = _stretch_starts(res[sweep] > limit, _REPAIR_STRETCH)
+        stretches = [sweep[a - 1:b] for a, b in zip(starts, starts[1:] + [len(sweep)])]
         # Where few bodies are bad the sweep costs less than starting workers.
         few = np.count_nonzero(res[sweep] > limit) < _REPAIR_IN_PROCESS
         run = Threads(1) if few else (engine or Threads())
@@ -448,11 +448,28 @@ def _repair(templates: Templates, surfaces: FrameSurfaces, rot: np.ndarray, tran
             rot[stretch[1:]], trans[stretch[1:]], res[stretch[1:]] = r, tr, rs
 
 
-#: Frames per stretch of a repair sweep. Each cut can change the result (a chain
-#: restarts there), so stretches are long: on the built-in subjects, 48 gave
-#: the serial sweep's results or better over seeds 0-2, 16-32 and 64 worse
-#: ones on the quadruped (``benchmarks/bench_pipeline.py --seeds 0,1,2``).
-_REPAIR_STRETCH = 48
+def _stretch_starts(bad: np.ndarray, length: int) -> list[int]:
+    """Where the stretches of a sweep start (positions in the sweep, the first 1),
+    about ``length`` apart where the sweep allows.
+
+    ``bad`` [N, B] marks the bodies that are bad before the sweep. A frame
+    whose bad bodies are all good in the frame before does not depend on how
+    the sweep got there (good poses are never changed), so a stretch that
+    starts there gives the serial sweep's result bit for bit. Stretches start
+    only at such frames, the nearest to each multiple of ``length``, within
+    half a stretch of it; where there is none, the stretch runs on.
+    """
+    exact = np.flatnonzero(~(bad[1:] & bad[:-1]).any(axis=1)) + 1  # positions 1..N-1
+    starts = [1]
+    for cut in range(1 + length, len(bad), length):
+        near = exact[(exact > starts[-1]) & (np.abs(exact - cut) <= length // 2)]
+        if near.size:
+            starts.append(int(near[np.argmin(np.abs(near - cut))]))
+    return starts
+
+
+#: Frames per stretch of a repair sweep, where the sweep can be cut there.
+_REPAIR_STRETCH = 16
 #: Bad (frame, body) pairs below which a sweep runs in this process.
 _REPAIR_IN_PROCESS = 64
 
