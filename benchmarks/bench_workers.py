@@ -8,7 +8,8 @@ and with ``--workers`` workers, serial and parallel runs alternating,
 * surface: reading each frame and taking its weighted voxel sample;
 * registration: the first ICP of every body in every frame (from the
   ellipsoids' poses, full iterations), with its repair sweeps, which run
-  serially after it (their share of the serial time is printed);
+  after it in stretches cut only where the sweep allows (their share of the
+  serial time is printed);
 * re-registration: the final ICP, after the bodies were corrected;
 * articulation: the bodies registered again with their joints held (only
   where the subject has bodies to re-register, e.g. the quadruped);
@@ -61,16 +62,17 @@ class _PlainThreads(Threads):
         return super().map(fn, items, **shared)
 
 
-class _SerialPart:
+class _RepairPart:
     """Time spent in the registration's repair sweeps (`registration._repair`),
-    which run serially after the frames are registered: the part of a
-    registration stage that no number of workers speeds up."""
+    which run after the frames are registered, in stretches cut only where a
+    frame's bad bodies were all good in the frame before: the part of a
+    registration stage that more workers than stretches cannot speed up."""
 
     def __init__(self):
         self.seconds = 0.0
         self._real = registration._repair
 
-    def __enter__(self) -> "_SerialPart":
+    def __enter__(self) -> "_RepairPart":
         def timed(*a, **k):
             start = time.perf_counter()
             try:
@@ -188,7 +190,7 @@ def main(argv=None) -> int:
     same = dict.fromkeys(many, True)
     for _ in range(args.repeat):
         for stage, run_stage in stages.items():
-            with _SerialPart() as part:
+            with _RepairPart() as part:
                 t1, out1 = _timed(lambda: run_stage(Threads(1)))
             serial[stage].append(part.seconds)
             one[stage].append(t1)
@@ -205,7 +207,7 @@ def main(argv=None) -> int:
         for stage in stages:
             t1, tn = np.array(one[stage]), np.array(many[engine, stage])
             part = np.median(serial[stage])
-            note = f"  (serial repair sweeps {ms * part:.2f} of the 1-worker time)" if part > 0 else ""
+            note = f"  (repair sweeps {ms * part:.2f} of the 1-worker time)" if part > 0 else ""
             print(f"  {stage:15s} {ms * np.median(t1):6.2f} -> {ms * np.median(tn):6.2f}  "
                   f"speed-up {np.median(t1 / tn):4.2f}x  identical results: {same[engine, stage]}{note}")
         total_n = np.sum([many[engine, stage] for stage in stages], axis=0)
