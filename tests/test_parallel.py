@@ -136,6 +136,10 @@ def test_batches_shrink_towards_the_end_and_cover_every_item_once():
         assert sizes[-1] == 1  # the last batches are single items
     # One item per batch where asked (a few long tasks).
     assert list(Processes(2).map(_scaled, range(5), batch=1, factor=2)) == [0, 2, 4, 6, 8]
+    # Fewer batches than processes (no worker forked for nothing), and none.
+    assert list(Processes(4).map(_scaled, range(2), batch=1, factor=3)) == [0, 3]
+    assert list(Processes(4).map(_scaled, range(1), factor=3)) == [0]
+    assert list(Processes(4).map(_scaled, [], factor=3)) == []
 
 
 def _scaled(item, factor):

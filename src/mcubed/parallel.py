@@ -279,7 +279,9 @@ class Processes:
         batches = _Batches(ctx, list(items), batch or self.batch, window=4 * n, processes=n)
         _FORK_SHARED = shared
         try:
-            workers = [ctx.Process(target=_worker, args=(fn, batches), daemon=True) for _ in range(n - 1)]
+            # No more workers than batches beside the caller's (a few long tasks).
+            forks = min(n, batches.count) - 1
+            workers = [ctx.Process(target=_worker, args=(fn, batches), daemon=True) for _ in range(forks)]
             for w in workers:
                 w.start()
         finally:

@@ -435,11 +435,12 @@ def _repair(templates: Templates, surfaces: FrameSurfaces, rot: np.ndarray, tran
     typical = np.median(res[frames], axis=0)
     limit = params.repair_factor * np.maximum(typical, 1e-6)
     for sweep in (frames, frames[::-1]):
+        bad = res[sweep] > limit
         # Each stretch with the frame before it, whose pose it starts from.
-        starts = _stretch_starts(res[sweep] > limit, _REPAIR_STRETCH)
+        starts = _stretch_starts(bad, _REPAIR_STRETCH)
         stretches = [sweep[a - 1:b] for a, b in zip(starts, starts[1:] + [len(sweep)])]
         # Where few bodies are bad the sweep costs less than starting workers.
-        few = np.count_nonzero(res[sweep] > limit) < _REPAIR_IN_PROCESS
+        few = np.count_nonzero(bad) < _REPAIR_IN_PROCESS
         run = Threads(1) if few else (engine or Threads())
         done = run.map(_repair_stretch, stretches, gil_bound=True, batch=1, templates=templates,
                        surfaces=surfaces, rotations=rot, translations=trans, residuals=res,
