@@ -161,9 +161,7 @@ class _Batches:
     Batches hold ``size`` items, fewer towards the end (half of what is left
     per process, as in guided scheduling), so the processes run out of work at
     about the same time instead of one finishing a whole last batch while the
-    others wait: the quadruped's surface stage on 2 workers ran 1.49× faster
-    than serially that way, 1.38× with batches of 4 to the end
-    (``benchmarks/bench_workers.py``, 2026-12-15).
+    others wait (measured in docs/results.md, "guided batches").
 
     ``slots`` bounds the batches the workers have computed and the caller not
     yet taken, so a long sequence never has more than a few frames' results
