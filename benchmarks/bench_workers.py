@@ -8,8 +8,8 @@ and with ``--workers`` workers, serial and parallel runs alternating,
 * surface: reading each frame and taking its weighted voxel sample;
 * registration: the first ICP of every body in every frame (from the
   ellipsoids' poses, full iterations), with its repair sweeps, which run
-  after it in stretches cut only where the sweep allows (their share of the
-  serial time is printed);
+  after it, their independent chains in groups side by side (their share of
+  the serial time is printed);
 * re-registration: the final ICP, after the bodies were corrected;
 * articulation: the bodies registered again with their joints held (only
   where the subject has bodies to re-register, e.g. the quadruped);
@@ -64,9 +64,9 @@ class _PlainThreads(Threads):
 
 class _RepairPart:
     """Time spent in the registration's repair sweeps (`registration._repair`),
-    which run after the frames are registered, in stretches cut only where a
-    frame's bad bodies were all good in the frame before: the part of a
-    registration stage that more workers than stretches cannot speed up."""
+    which run after the frames are registered, their independent chains in
+    groups side by side: the part of a registration stage that more workers
+    than groups cannot speed up."""
 
     def __init__(self):
         self.seconds = 0.0

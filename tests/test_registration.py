@@ -218,62 +218,115 @@ def test_trees_built_ahead_are_kept_and_answer_as_built_on_demand():
         assert np.array_equal(d1, d2) and np.array_equal(i1, i2)
 
 
-def test_repair_bridges_a_run_of_bad_starts_the_same_in_stretches(one_body, monkeypatch):
+@pytest.fixture(scope="module")
+def three_bodies():
+    """The object cut across its long axis into three bodies (labels by x)."""
+    reference = _voxelise([(np.eye(3), np.zeros(3), (0, 0, 0))])
+    return _templates(reference, lambda p: np.digitize(p[:, 0], [CENTRE[0] - 4.0, CENTRE[0] + 4.0]))
+
+
+@pytest.mark.parametrize("bad_runs", [
+    {0: range(4, 9)},  # one body: one chain
+    {0: range(3, 8), 1: range(6, 11), 2: range(10, 13)},  # overlapping runs, split between groups
+])
+def test_repair_bridges_runs_of_bad_starts_the_same_in_groups(one_body, three_bodies, bad_runs, monkeypatch):
     """Frames whose starting poses are far off are registered again from their
-    neighbours' poses; cut into stretches run side by side, the sweeps give the
-    one-chain result bit for bit, on any engine."""
+    neighbours' poses. Cut into groups that run side by side, the sweeps give
+    the same poses on any engine, and those of one group (the whole sweep as
+    one chain) up to the rounding of the bodies' batched sums."""
     from mcubed import registration
     from mcubed.parallel import Processes, Threads
 
-    tpl, pts = one_body
-    n = 16
+    tpl, pts = one_body if len(bad_runs) == 1 else three_bodies
+    n, n_b = 16, tpl.n_bodies
     truth_t = np.array([[0.6 * k, -0.4 * k, 0.3 * k] for k in range(n)])
     targets = []
     for shift in truth_t:
         fv = frame_voxels(_voxelise([(np.eye(3), shift, (0, 0, 0))]))
         targets.append(fv.occupied[fv.surface].astype(float))
     surfaces = FrameSurfaces(targets)
-    eye = np.tile(np.eye(3), (n, 1, 1, 1))
+    eye = np.tile(np.eye(3), (n, n_b, 1, 1))
+    true_t = np.repeat(truth_t[:, None], n_b, axis=1)
     params = RegistrationParameters(iterations=4)
-    # What each frame gives from its true pose, and from far-off starts in a run.
-    good, good_res = register_sequence(tpl, surfaces, BodyMotion(eye, truth_t[:, None]), params)
-    bad = np.arange(4, 9)
-    start_r, start_t = eye.copy(), truth_t[:, None].copy()
+    # What each frame gives from its true poses, and from far-off starts in runs.
+    good, good_res = register_sequence(tpl, surfaces, BodyMotion(eye, true_t), params)
+    start_r, start_t = eye.copy(), true_t.copy()
+    bad = np.zeros((n, n_b), bool)
+    for body, frames in bad_runs.items():
+        bad[list(frames), body] = True
     start_r[bad] = axis_angle([0.3, 0.2, 1.0], 50.0)
     start_t[bad] += [6.0, -5.0, 4.0]
     start = BodyMotion(start_r, start_t)
 
     def error(motion):
-        return np.array([_point_error(motion.rotations[k, 0], motion.translations[k, 0],
-                                      good.rotations[k, 0], good.translations[k, 0], pts) for k in range(n)])
+        return np.array([[_point_error(motion.rotations[k, b], motion.translations[k, b],
+                                       good.rotations[k, b], good.translations[k, b], pts)
+                          for b in range(n_b)] for k in range(n)])
 
     unrepaired, res0 = register_sequence(tpl, surfaces, start, replace(params, repair_factor=0))
-    assert np.all(error(unrepaired)[bad] > 5.0) and np.all(res0[bad] > 3 * good_res[bad])
+    # Far off, and far enough above each body's usual residual to be repaired.
+    usual = np.median(good_res[1:], axis=0)
+    assert np.all(error(unrepaired)[bad] > 5.0)
+    assert np.all(res0[bad] > params.repair_factor * usual[np.nonzero(bad)[1]])
     results = []
     for length, engine in ((10**6, Threads(1)), (3, Threads(1)), (3, Processes(2))):
-        monkeypatch.setattr(registration, "_REPAIR_STRETCH", length)
+        monkeypatch.setattr(registration, "_REPAIR_GROUP_FRAMES", length)
         monkeypatch.setattr(registration, "_REPAIR_IN_PROCESS", 0)  # on the engine, however few
         results.append(register_sequence(tpl, surfaces, start, params, engine=engine))
     for motion, residuals in results:
         assert error(motion).max() < 0.5
-        assert np.all(residuals[bad] < 1.2 * good_res[bad])
-    for motion, residuals in results[1:]:
-        assert np.array_equal(motion.translations, results[0][0].translations)
-        assert np.array_equal(motion.rotations, results[0][0].rotations)
-        assert np.array_equal(residuals, results[0][1])
+        assert np.all(residuals[bad] < 1.2 * good_res[bad] + 0.05)
+    (one, one_res), (split, split_res), (forked, forked_res) = results
+    assert np.array_equal(forked.rotations, split.rotations)
+    assert np.array_equal(forked.translations, split.translations)
+    assert np.array_equal(forked_res, split_res)
+    np.testing.assert_allclose(split.rotations, one.rotations, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(split.translations, one.translations, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(split_res, one_res, rtol=1e-9)
 
 
-def test_repair_stretches_start_only_where_the_history_cannot_matter():
-    from mcubed.registration import _stretch_starts
+def _group_of(groups, shape):
+    """Which group holds each pose (-1: none)."""
+    owner = np.full(shape, -1)
+    for g, (positions, mask) in enumerate(groups):
+        rows, cols = np.nonzero(mask)
+        assert np.all(owner[positions[rows], cols] == -1)  # in one group only
+        owner[positions[rows], cols] = g
+    return owner
 
-    bad = np.zeros((20, 2), bool)
-    bad[3:9, 0] = True  # body 0 bad in frames 3-8: no cut inside
-    bad[8:12, 1] = True  # body 1 takes over at 8 and runs to 11
-    bad[15, 1] = True
-    starts = _stretch_starts(bad, 4)
-    assert starts[0] == 1 and starts == sorted(set(starts))
-    for s in starts[1:]:
-        assert not (bad[s] & bad[s - 1]).any()
-    assert not set(starts) & set(range(4, 12))
-    assert _stretch_starts(np.ones((20, 1), bool), 4) == [1]  # never a cut: one stretch
-    assert _stretch_starts(bad, 10**6) == [1]
+
+@pytest.mark.parametrize("seed", range(4))
+def test_repair_groups_keep_every_chain_whole(seed):
+    """Every bad pose after the sweep's first frame is in exactly one group, and
+    the poses that depend on each other are in the same one: a body bad in two
+    frames in a row, and all of a frame's bad bodies when they were all bad
+    in the frame before."""
+    from mcubed.registration import _repair_groups
+
+    rng = np.random.default_rng(seed)
+    n, n_b = 120, 6
+    bad = np.zeros((n, n_b), bool)
+    for b in range(n_b):  # runs of 1 to 12 bad frames
+        k = 0
+        while k < n:
+            k += int(rng.integers(1, 15))
+            length = int(rng.integers(1, 13))
+            bad[k:k + length, b] = True
+            k += length
+    groups = _repair_groups(bad, 16)
+    owner = _group_of(groups, bad.shape)
+    assert np.array_equal(owner[1:] >= 0, bad[1:]) and np.all(owner[0] == -1)
+    both = bad[1:] & bad[:-1]
+    both[0] = False  # the sweep's first frame is never repaired
+    assert np.array_equal(owner[1:][both], owner[:-1][both])
+    for i in range(1, n):
+        if bad[i].any() and not (bad[i] & ~bad[i - 1]).any():
+            assert len(set(owner[i][bad[i]])) == 1
+    for positions, mask in groups:
+        assert np.all(np.diff(positions) > 0) and mask.any(axis=1).all()
+    assert len(groups) > n // 32  # cut into groups of about 16 frames
+    assert len(_repair_groups(bad, 10**6)) == 1
+    assert _repair_groups(np.zeros((10, 2), bool), 4) == []
+    first_only = np.zeros((10, 2), bool)
+    first_only[0] = True
+    assert _repair_groups(first_only, 4) == []

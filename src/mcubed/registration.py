@@ -19,6 +19,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from .bodies import BodyMotion
 from .neighbours import SurfaceTree
@@ -425,72 +427,133 @@ def _repair(templates: Templates, surfaces: FrameSurfaces, rot: np.ndarray, tran
     registered from the previous (next) frame's pose, when that fits better, so
     a run of bad frames is bridged from either end.
 
-    A sweep is a chain, frame after frame, but it can be cut where a frame's
-    bad bodies were all good in the frame before (`_stretch_starts`): the
-    stretches between such cuts run side by side and give the serial sweep's
-    result bit for bit, on any number of workers.
+    A sweep runs from frame to frame, but a frame depends on the one before
+    only through the bodies bad in both (`_repair_groups`): the bad poses fall
+    into independent chains, which run side by side in groups. The groups
+    follow from the bad poses alone, so every engine and number of workers
+    gives the same poses; and as a body's ICP does not depend on the bodies
+    batched with it (but for the rounding of its sums), they are the one
+    chain's (bit for bit on the built-in subjects and the recordings in
+    ``../shared``, docs/results.md).
     """
     if len(frames) < 3:
         return
     typical = np.median(res[frames], axis=0)
     limit = params.repair_factor * np.maximum(typical, 1e-6)
-    for sweep in (frames, frames[::-1]):
+    for sweep in (np.asarray(frames), np.asarray(frames[::-1])):
         bad = res[sweep] > limit
-        # Each stretch with the frame before it, whose pose it starts from.
-        starts = _stretch_starts(bad, _REPAIR_STRETCH)
-        stretches = [sweep[a - 1:b] for a, b in zip(starts, starts[1:] + [len(sweep)])]
+        groups = _repair_groups(bad, _REPAIR_GROUP_FRAMES)
+        # The largest groups first: no worker is left with a long one at the end.
+        groups.sort(key=lambda g: -np.count_nonzero(g[1]))
         # Where few bodies are bad the sweep costs less than starting workers.
         few = np.count_nonzero(bad) < _REPAIR_IN_PROCESS
         run = Threads(1) if few else (engine or Threads())
-        done = run.map(_repair_stretch, stretches, gil_bound=True, batch=1, templates=templates,
-                       surfaces=surfaces, rotations=rot, translations=trans, residuals=res,
+        done = run.map(_repair_group, groups, gil_bound=True, batch=1, sweep=sweep, templates=templates,
+                       surfaces=surfaces, rotations=rot, translations=trans, residuals=res, bad=bad,
                        limit=limit, params=params)
-        for stretch, (r, tr, rs) in zip(stretches, list(done)):
-            rot[stretch[1:]], trans[stretch[1:]], res[stretch[1:]] = r, tr, rs
+        for (positions, mask), (r, tr, rs) in zip(groups, list(done)):
+            rows, bodies = np.nonzero(mask)
+            times = sweep[positions[rows]]
+            rot[times, bodies], trans[times, bodies], res[times, bodies] = r, tr, rs
 
 
-def _stretch_starts(bad: np.ndarray, length: int) -> list[int]:
-    """Where the stretches of a sweep start (positions in the sweep, the first 1),
-    about ``length`` apart where the sweep allows.
+def _repair_groups(bad: np.ndarray, length: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The bad poses of a sweep in independent groups of about ``length``
+    frames each.
 
-    ``bad`` [N, B] marks the bodies that are bad before the sweep. A frame
-    whose bad bodies are all good in the frame before does not depend on how
-    the sweep got there (good poses are never changed), so a stretch that
-    starts there gives the serial sweep's result bit for bit. Stretches start
-    only at such frames, the nearest to each multiple of ``length``, within
-    half a stretch of it; where there is none, the stretch runs on.
+    ``bad`` [N, B] marks the bodies that are bad before the sweep, in sweep
+    order; the sweep's first frame is never repaired. A bad pose is registered
+    again from the same body's pose in the frame before, and only when one of
+    the frame's bad bodies is good there; good poses never change. So frame i
+    depends on frame i − 1 only through the bodies bad in both: body b's pose
+    through b's, if b is bad in both, and all of frame i's bad poses through
+    those of frame i − 1 when every body bad in i is bad in i − 1 too (then
+    whether frame i is repaired depends on them). These links make the bad
+    poses into chains (connected components). A chain belongs to the group in
+    which it starts; the groups are cut, near every ``length`` frames, where
+    the fewest poses of chains started before run on past the cut.
+
+    Returns
+    -------
+    list of (positions, mask)
+        Per group, the sweep positions [K] it repairs poses in, in order, and
+        which poses [K, B].
     """
-    exact = np.flatnonzero(~(bad[1:] & bad[:-1]).any(axis=1)) + 1  # positions 1..N-1
-    starts = [1]
-    for cut in range(1 + length, len(bad), length):
-        near = exact[(exact > starts[-1]) & (np.abs(exact - cut) <= length // 2)]
-        if near.size:
-            starts.append(int(near[np.argmin(np.abs(near - cut))]))
-    return starts
+    n, n_b = bad.shape
+    rows, cols = np.nonzero(bad)
+    keep = rows >= 1
+    rows, cols = rows[keep], cols[keep]
+    if rows.size == 0:
+        return []
+    node = np.full(bad.shape, -1, np.int64)
+    node[rows, cols] = np.arange(rows.size)
+    both = bad[2:] & bad[1:-1]
+    # Frames whose bad bodies were all bad in the frame before: their bad
+    # poses hang together (and on the frame before's, through `both`), each
+    # linked to the next in the frame (nodes are numbered in C order).
+    tied = np.zeros(n, bool)
+    tied[1:] = ~(bad[1:] & ~bad[:-1]).any(axis=1)
+    next_in_tied = np.flatnonzero((rows[1:] == rows[:-1]) & tied[rows[1:]]) + 1
+    heads = np.concatenate([node[2:][both], next_in_tied])
+    tails = np.concatenate([node[1:-1][both], next_in_tied - 1])
+    graph = coo_matrix((np.ones(heads.size), (heads, tails)), shape=(rows.size, rows.size))
+    _, chain = connected_components(graph, directed=False)
+    first = np.full(chain.max() + 1, n, np.int64)
+    np.minimum.at(first, chain, rows)
+    start = first[chain]  # where each pose's chain starts
+    # carried[c]: poses at c or later of chains that start before c.
+    carried = np.zeros(n + 2, np.int64)
+    np.add.at(carried, start + 1, 1)
+    np.add.at(carried, rows + 1, -1)
+    carried = np.cumsum(carried)
+    cuts = [1]
+    for c in range(1 + length, n, length):
+        window = np.arange(max(cuts[-1] + 1, c - length // 2), min(n, c + length // 2 + 1))
+        if window.size:
+            # Fewest carried poses first, then nearest to c.
+            cuts.append(int(window[np.argmin(carried[window] * (length + 1) + np.abs(window - c))]))
+    group = np.searchsorted(np.asarray(cuts), start, side="right") - 1
+    out = []
+    for g in np.unique(group):
+        mine = group == g
+        positions = np.unique(rows[mine])
+        mask = np.zeros((positions.size, n_b), bool)
+        mask[np.searchsorted(positions, rows[mine]), cols[mine]] = True
+        out.append((positions, mask))
+    return out
 
 
-#: Frames per stretch of a repair sweep, where the sweep can be cut there.
-_REPAIR_STRETCH = 16
+#: Frames of a sweep per group of its repairs.
+_REPAIR_GROUP_FRAMES = 16
 #: Bad (frame, body) pairs below which a sweep runs in this process.
 _REPAIR_IN_PROCESS = 64
 
 
 @stage_task("registration")
-def _repair_stretch(stretch: list[int], templates: Templates, surfaces: FrameSurfaces,
-                    rotations: np.ndarray, translations: np.ndarray, residuals: np.ndarray,
-                    limit: np.ndarray, params: RegistrationParameters):
-    """One stretch of a `_repair` sweep: frames ``stretch[1:]`` in order, each from
-    the one before (the residuals and poses [T, B] are the sweep's starting
-    ones); their new poses and residuals."""
-    rot, trans, res = rotations[stretch].copy(), translations[stretch].copy(), residuals[stretch].copy()
-    for i in range(1, len(stretch)):
-        bad = res[i] > limit
-        if not bad.any() or np.all(res[i - 1][bad] > limit[bad]):
+def _repair_group(group: tuple[np.ndarray, np.ndarray], sweep: np.ndarray, templates: Templates,
+                  surfaces: FrameSurfaces, rotations: np.ndarray, translations: np.ndarray,
+                  residuals: np.ndarray, bad: np.ndarray, limit: np.ndarray, params: RegistrationParameters):
+    """One group of a `_repair` sweep (see `_repair_groups`): its poses, frame
+    after frame in sweep order, each from the same body's in the frame before
+    (``rotations``, ``translations`` and ``residuals`` [T, B] as the sweep
+    found them, ``bad`` [N, B] in sweep order). Their new poses and residuals,
+    in the C order of the group's mask."""
+    positions, mask = group
+    times = sweep[positions]
+    rot, trans, res = rotations[times].copy(), translations[times].copy(), residuals[times].copy()
+    for k, p in enumerate(positions):
+        if k and positions[k - 1] == p - 1:  # the group's own poses, as repaired
+            r0, t0, s0 = rot[k - 1], trans[k - 1], res[k - 1]
+        else:  # none of the group's bodies is bad there: the poses of before the sweep
+            q = sweep[p - 1]
+            r0, t0, s0 = rotations[q], translations[q], residuals[q]
+        # Repaired when a bad body of the frame is good in the one before: when
+        # they were all bad there, they are all in this group.
+        if np.all(s0[bad[p]] > limit[bad[p]]):
             continue
-        ids = np.flatnonzero(bad)
-        r, tr, rs = register_frame(templates.take(ids), surfaces.tree(stretch[i]), rot[i - 1][ids],
-                                   trans[i - 1][ids], params)
-        better = rs < res[i][ids]
+        ids = np.flatnonzero(mask[k])
+        r, tr, rs = register_frame(templates.take(ids), surfaces.tree(times[k]), r0[ids], t0[ids], params)
+        better = rs < res[k][ids]
         ids = ids[better]
-        rot[i][ids], trans[i][ids], res[i][ids] = r[better], tr[better], rs[better]
-    return rot[1:], trans[1:], res[1:]
+        rot[k][ids], trans[k][ids], res[k][ids] = r[better], tr[better], rs[better]
+    return rot[mask], trans[mask], res[mask]
