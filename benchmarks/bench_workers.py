@@ -8,8 +8,8 @@ and with ``--workers`` workers, serial and parallel runs alternating,
 * surface: reading each frame and taking its weighted voxel sample;
 * registration: the first ICP of every body in every frame (from the
   ellipsoids' poses, full iterations), with its repair sweeps, which run
-  after it, their independent chains in groups side by side (their share of
-  the serial time is printed);
+  after it, their independent chains in groups side by side (their part of
+  the time, with 1 and with N workers, is printed);
 * re-registration: the final ICP, after the bodies were corrected;
 * articulation: the bodies registered again with their joints held (only
   where the subject has bodies to re-register, e.g. the quadruped);
@@ -187,6 +187,7 @@ def main(argv=None) -> int:
     one = {stage: [] for stage in stages}
     many = {(engine, stage): [] for engine in names for stage in stages}
     serial = {stage: [] for stage in stages}
+    repair_n = {key: [] for key in many}
     same = dict.fromkeys(many, True)
     for _ in range(args.repeat):
         for stage, run_stage in stages.items():
@@ -195,8 +196,10 @@ def main(argv=None) -> int:
             serial[stage].append(part.seconds)
             one[stage].append(t1)
             for engine in names:
-                tn, outn = _timed(lambda: run_stage(ENGINES[engine](args.workers)))
+                with _RepairPart() as part:
+                    tn, outn = _timed(lambda: run_stage(ENGINES[engine](args.workers)))
                 many[engine, stage].append(tn)
+                repair_n[engine, stage].append(part.seconds)
                 same[engine, stage] &= (all(np.array_equal(a, b) for a, b in zip(out1, outn))
                                         if isinstance(out1, list) else bool(np.array_equal(out1, outn)))
     ms = 1000.0 / args.frames
@@ -206,8 +209,8 @@ def main(argv=None) -> int:
             print(f" {engine}:")
         for stage in stages:
             t1, tn = np.array(one[stage]), np.array(many[engine, stage])
-            part = np.median(serial[stage])
-            note = f"  (repair sweeps {ms * part:.2f} of the 1-worker time)" if part > 0 else ""
+            part, part_n = np.median(serial[stage]), np.median(repair_n[engine, stage])
+            note = f"  (repair sweeps {ms * part:.2f} -> {ms * part_n:.2f})" if part > 0 else ""
             print(f"  {stage:15s} {ms * np.median(t1):6.2f} -> {ms * np.median(tn):6.2f}  "
                   f"speed-up {np.median(t1 / tn):4.2f}x  identical results: {same[engine, stage]}{note}")
         total_n = np.sum([many[engine, stage] for stage in stages], axis=0)
