@@ -202,6 +202,26 @@ def test_batches_cover_the_bodies_with_points_and_keep_results():
     np.testing.assert_array_equal(rot[-1], np.eye(3))
 
 
+def test_repeated_templates_register_each_copy_as_on_its_own(one_body):
+    """`Templates.repeat`: copies of the bodies, numbered copy after copy, each
+    registered from its own start as it would be alone."""
+    tpl, _ = one_body
+    copies = tpl.repeat(3)
+    assert copies.n_bodies == 3 and np.array_equal(np.bincount(copies.body), [len(tpl.body)] * 3)
+    assert np.all(np.diff(copies.body) >= 0)
+    moved = frame_voxels(_voxelise([(axis_angle([0, 0, 1], 6.0), [1.0, -0.5, 0.5], (0, 0, 0))]))
+    tree = SurfaceTree(moved.occupied[moved.surface].astype(float))
+    starts = np.stack([np.eye(3), axis_angle([1, 0, 0], 4.0), axis_angle([0, 1, 0], -5.0)])
+    shifts = np.array([[0.0, 0.0, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.0, 0.5]])
+    params = RegistrationParameters(iterations=5)
+    rot, trans, res = register_frame(copies, tree, starts, shifts, params)
+    for k in range(3):
+        r1, t1, s1 = register_frame(tpl, tree, starts[k:k + 1], shifts[k:k + 1], params)
+        np.testing.assert_allclose(rot[k], r1[0], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(trans[k], t1[0], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(res[k], s1[0], rtol=1e-9)
+
+
 def test_trees_built_ahead_are_kept_and_answer_as_built_on_demand():
     """`FrameSurfaces.build_trees` builds the missing trees only, and each
     answers as the tree `tree(t)` would build on its own."""

@@ -128,3 +128,37 @@ def test_a_fast_body_swinging_past_another_is_tracked_on_its_own_surface():
 def _rot_z(angle_deg: float) -> np.ndarray:
     a = np.radians(angle_deg)
     return np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_all_starts_are_registered_at_once_and_the_best_kept_per_body():
+    """`_best_start` registers every start in one batch of copies of the bodies;
+    per body it keeps the start whose result leaves the fewest points off the
+    surface, the earliest on a tie, as registering the starts one by one."""
+    from mcubed.registration import outlier_fraction, register_frame
+    from mcubed.tracking import _best_start
+
+    angle = np.radians(35.0)
+    turned = np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0, 0, 1.0]])
+    templates, surfaces = pivot_scene_surfaces([_scene(0.0), _scene(35.0)], PIVOT[0])  # block 0, paddle 1
+    tree = surfaces.tree(1)
+    eye = np.eye(3)
+    # The paddle right only from the second start (the third repeats it: a
+    # tie), the block right from all three.
+    starts = [np.stack([eye, eye]), np.stack([eye, turned]), np.stack([eye, turned])]
+    joints, targets = np.array([PIVOT, PIVOT]), np.array([PIVOT, PIVOT])
+    icp, params = RegistrationParameters(iterations=3), TrackingParameters()
+    tol = RegistrationParameters().min_trim_voxels
+    rot, trans, score = _best_start(templates, tree, starts, joints, targets, icp, params, tol)
+    one_by_one = []
+    for r0 in starts:
+        r, t, _ = register_frame(templates, tree, r0, targets - np.einsum("bij,bj->bi", r0, joints), icp,
+                                 anchors=(joints, targets), anchor_weight=params.anchor_weight)
+        one_by_one.append((r, t, outlier_fraction(templates, tree, r, t, tol)))
+    scores = np.array([s for _, _, s in one_by_one])
+    chosen = np.argmin(scores, axis=0)
+    assert list(chosen) == [0, 1]  # the earliest of equal scores
+    assert np.array_equal(score, scores.min(axis=0))
+    for b, k in enumerate(chosen):
+        np.testing.assert_allclose(rot[b], one_by_one[k][0][b], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(trans[b], one_by_one[k][1][b], rtol=0, atol=1e-9)
+    assert rotation_angle_deg(rot[1] @ turned.T) < 3.0

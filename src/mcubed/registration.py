@@ -96,6 +96,13 @@ class Templates:
         order = order[np.argsort(new[order], kind="stable")]
         return Templates(self.points[order], self.normals[order], new[order], len(bodies))
 
+    def repeat(self, copies: int) -> "Templates":
+        """``copies`` copies of all the bodies, one after the other: body b of
+        copy i is body i·B + b (to register several starting poses at once)."""
+        offsets = np.repeat(np.arange(copies) * self.n_bodies, len(self.body))
+        return Templates(np.tile(self.points, (copies, 1)), np.tile(self.normals, (copies, 1)),
+                         np.tile(self.body, copies) + offsets, copies * self.n_bodies)
+
     def padded(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Points and normals as [B, M, 3] arrays, one row per body padded to the
         largest body's M points, and the [B, M] mask of real points: per-body

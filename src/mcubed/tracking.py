@@ -136,19 +136,21 @@ def fast_bodies(templates: Templates, motion: BodyMotion, params: TrackingParame
 def _best_start(templates: Templates, tree, starts: list[np.ndarray], joints: np.ndarray, targets: np.ndarray,
                 icp: RegistrationParameters, params: TrackingParameters, tol: float):
     """Anchored ICP from each start rotation; per body, the result that leaves the
-    fewest template points off the surface (rotations, translations, scores)."""
-    best_r = best_t = best = None
-    for r0 in starts:
-        t0 = targets - np.einsum("bij,bj->bi", r0, joints)
-        r, tr, _ = register_frame(templates, tree, r0, t0, icp, anchors=(joints, targets),
-                                  anchor_weight=params.anchor_weight)
-        score = outlier_fraction(templates, tree, r, tr, tol)
-        if best is None:
-            best_r, best_t, best = r, tr, score
-            continue
-        better = score < best
-        best_r[better], best_t[better], best[better] = r[better], tr[better], score[better]
-    return best_r, best_t, best
+    fewest template points off the surface, the earliest start on a tie
+    (rotations, translations, scores)."""
+    # All starts in one batch of copies of the bodies: a body's ICP does not
+    # depend on what it is batched with, and one call for the lot costs the
+    # tracking a third to a sixth of the calls.
+    k, n = len(starts), templates.n_bodies
+    r0 = np.concatenate(starts)
+    joint, target = np.tile(joints, (k, 1)), np.tile(targets, (k, 1))
+    copies = templates.repeat(k)
+    t0 = target - np.einsum("bij,bj->bi", r0, joint)
+    r, tr, _ = register_frame(copies, tree, r0, t0, icp, anchors=(joint, target),
+                              anchor_weight=params.anchor_weight)
+    score = outlier_fraction(copies, tree, r, tr, tol).reshape(k, n)
+    pick = np.argmin(score, axis=0) * n + np.arange(n)
+    return r[pick], tr[pick], score.reshape(-1)[pick]
 
 
 def _target_tree(surfaces: FrameSurfaces, t: int, reference_labels: ReferenceLabels | None,
