@@ -530,3 +530,38 @@ def test_a_stopped_run_leaves_no_output_and_says_so(tmp_path, signame, code, wor
     lines = stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"mcubed: {word}; ") and "Traceback" not in stderr, stderr
     _no_output(out)
+
+
+# The finalizer's exception is printed, as Python does, and pytest reports it.
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_an_interrupt_swallowed_by_a_finalizer_still_stops_the_run(tmp_path, capsys, monkeypatch):
+    """Python only prints an exception raised inside a finalizer (``__del__``),
+    and a signal can land there: the run must still stop before committing
+    any output, and say so."""
+    import mcubed.pipeline
+    from mcubed.output import interrupt
+    from mcubed.synth.render import render_sequence
+    from mcubed.synth.subjects import robot_arm
+
+    occ, grid, _ = render_sequence(robot_arm(n_frames=8), resolution=32)
+    save_volumes(tmp_path / "arm.npz", occ, grid)
+    real_run = mcubed.pipeline.run
+
+    class Finalized:
+        def __del__(self):
+            interrupt(KeyboardInterrupt)  # as the SIGINT handler does, inside a finalizer
+
+    def run_with_a_lost_interrupt(*args, **kwargs):
+        Finalized()  # its interrupt is printed and swallowed
+        return real_run(*args, **kwargs)
+
+    monkeypatch.setattr(mcubed.pipeline, "run", run_with_a_lost_interrupt)
+    out = tmp_path / "out"
+    assert main(["run", str(tmp_path / "arm.npz"), "--out", str(out), "-q"]) == 130
+    err = capsys.readouterr().err
+    assert "mcubed: interrupted; " in err
+    _no_output(out)
+    # Forgotten once the run has ended: the next one writes its output.
+    monkeypatch.setattr(mcubed.pipeline, "run", real_run)
+    assert main(["run", str(tmp_path / "arm.npz"), "--out", str(out), "-q"]) == 0
+    assert (out / "motion.npz").is_file()

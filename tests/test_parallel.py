@@ -197,6 +197,26 @@ def test_dask_cluster_gives_the_local_result(arm, cluster, tmp_path):
 
 
 @pytest.mark.slow
+def test_dask_cluster_repairs_as_the_local_engines(cluster, monkeypatch):
+    """The registration's repair sweeps, their groups of chains on the cluster,
+    give the poses of the local run (the quadruped at 64³ has bad poses to
+    repair; every sweep goes to the engine, however few they are)."""
+    from mcubed import registration
+    from mcubed.parallel import DaskEngine
+
+    monkeypatch.setattr(registration, "_REPAIR_IN_PROCESS", 0)
+    occ, grid, _ = render_sequence(SUBJECTS["quadruped"](n_frames=20), resolution=64)
+    volumes = VolumeSequence.from_array(occ, grid, source="quadruped")
+    swept = []
+    real = registration._repair_groups
+    monkeypatch.setattr(registration, "_repair_groups", lambda bad, n: swept.append(real(bad, n)) or swept[-1])
+    local = run(volumes, Parameters(workers=2))
+    assert sum(len(groups) for groups in swept) >= 3  # groups to run side by side
+    with DaskEngine(cluster.scheduler_address) as engine:
+        _same(local, run(volumes, engine=engine))
+
+
+@pytest.mark.slow
 def test_a_dead_dask_worker_is_an_engine_error(cluster):
     import dask
 

@@ -19,6 +19,33 @@ import numpy as np
 
 from .errors import McubedError
 
+#: The interruption a signal handler raised (`interrupt`), until `clear_interruption`.
+_pending: list[type[BaseException]] = []
+
+
+def interrupt(kind: type[BaseException]) -> None:
+    """Raise ``kind`` from a signal handler, and remember it.
+
+    Python ignores an exception raised inside a finalizer (``__del__``, a
+    weakref callback), only printing it, and a signal lands there now and then
+    (the pipeline's process pools and queues have finalizers): the run would
+    go on and write its outputs as if never stopped. Remembered, the
+    interruption is raised again before any output is renamed into place.
+    """
+    if kind not in _pending:
+        _pending.append(kind)
+    raise kind()
+
+
+def clear_interruption() -> None:
+    """Forget a remembered interruption (a new run starts)."""
+    _pending.clear()
+
+
+def _raise_interruption() -> None:
+    if _pending:
+        raise _pending[0]()
+
 
 @contextmanager
 def atomic_file(path: str | Path) -> Iterator[Path]:
@@ -34,6 +61,7 @@ def atomic_file(path: str | Path) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        _raise_interruption()
         os.replace(tmp_path, path)
     except BaseException:
         tmp_path.unlink(missing_ok=True)
@@ -57,6 +85,7 @@ def atomic_directory(path: str | Path) -> Iterator[Path]:
         raise McubedError(f"{path}: cannot create output folder ({exc.strerror or exc})") from None
     try:
         yield tmp
+        _raise_interruption()
         if path.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=parent))
             os.replace(path, old / "previous")

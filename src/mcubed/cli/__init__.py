@@ -27,6 +27,7 @@ from typing import Sequence
 
 from .. import __version__
 from ..errors import McubedError, ParameterError
+from ..output import clear_interruption, interrupt
 from .demo import (
     _DEMO_EXAMPLES,
     _EVALUATE_EXAMPLES,
@@ -249,7 +250,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args: argparse.Namespace | None = None
     # SIGTERM (a scheduler or 'kill' stopping the run) ends it like Ctrl-C: the
     # output being written is removed and the run says so.
-    previous = _catch_sigterm()
+    clear_interruption()
+    previous = _catch_signals()
     try:
         try:
             args = parser.parse_args(argv)
@@ -287,8 +289,8 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"(run with --debug for the traceback)", file=sys.stderr)
         return 1
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+        _restore_signals(previous)
+        clear_interruption()
 
 
 class _Terminated(BaseException):
@@ -296,17 +298,25 @@ class _Terminated(BaseException):
     clean-up code sees it)."""
 
 
-def _catch_sigterm():
-    """Turn SIGTERM into `_Terminated` (in the main thread only); returns the
-    previous handler, or None where signals cannot be set."""
-
-    def handler(signum, frame):
-        raise _Terminated()
-
+def _catch_signals() -> dict | None:
+    """Turn SIGTERM into `_Terminated` and SIGINT into KeyboardInterrupt, both
+    remembered so that no output is committed after either (`output.interrupt`),
+    in the main thread only; returns the previous handlers, or None where
+    signals cannot be set."""
+    kinds = {signal.SIGTERM: _Terminated, signal.SIGINT: KeyboardInterrupt}
+    previous = {}
     try:
-        return signal.signal(signal.SIGTERM, handler)
-    except (ValueError, OSError, AttributeError):  # not the main thread, or no SIGTERM
+        for signum, kind in kinds.items():
+            previous[signum] = signal.signal(signum, lambda n, f, kind=kind: interrupt(kind))
+    except (ValueError, OSError, AttributeError):  # not the main thread, or no such signal
+        _restore_signals(previous)
         return None
+    return previous
+
+
+def _restore_signals(previous: dict | None) -> None:
+    for signum, handler in (previous or {}).items():
+        signal.signal(signum, handler)
 
 
 __all__ = ["ParameterError", "UsageError", "build_parser", "main", "parameters_from_args"]
