@@ -13,7 +13,7 @@ import tempfile
 import zipfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, NoReturn
 
 import numpy as np
 
@@ -23,7 +23,7 @@ from .errors import McubedError
 _pending: list[type[BaseException]] = []
 
 
-def interrupt(kind: type[BaseException]) -> None:
+def interrupt(kind: type[BaseException]) -> NoReturn:
     """Raise ``kind`` from a signal handler, and remember it.
 
     Python ignores an exception raised inside a finalizer (``__del__``, a
