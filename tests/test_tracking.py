@@ -8,7 +8,7 @@ from analytic import pivot_scene_surfaces, rotation_angle_deg
 from mcubed.bodies import BodyMotion
 from mcubed.labelling import ReferenceLabels
 from mcubed.registration import FrameSurfaces, RegistrationParameters, Templates
-from mcubed.tracking import TrackingParameters, fast_bodies, track_fast_bodies, tracking_fit
+from mcubed.tracking import TargetTrees, TrackingParameters, fast_bodies, track_fast_bodies, tracking_fit
 from mcubed.surface import frame_voxels
 
 SHAPE = (80, 80, 40)
@@ -123,6 +123,22 @@ def test_a_fast_body_swinging_past_another_is_tracked_on_its_own_surface():
     # Without the reference labels, or with the radius at 0, it is caught.
     assert worst(TrackingParameters(), None) > 10.0
     assert worst(TrackingParameters(exclusive_radius=0.0), reference) > 10.0
+    # The targets one tracking built serve the next from the same slow poses,
+    # with the same result; a slow body that moved gets its frame a new one.
+    params, radius, slow = TrackingParameters(), TrackingParameters().exclusive_radius, np.array([0, 2])
+    targets = TargetTrees()
+    first = track_fast_bodies(templates, surfaces, lagging, parents, joints, RegistrationParameters(), params,
+                              fast=fast, reference_labels=reference, targets=targets)
+    kept = targets.get(surfaces, 2, reference, lagging.rotations[2], lagging.translations[2], slow, radius)
+    again = track_fast_bodies(templates, surfaces, lagging, parents, joints, RegistrationParameters(), params,
+                              fast=fast, reference_labels=reference, targets=targets)
+    alone = track_fast_bodies(templates, surfaces, lagging, parents, joints, RegistrationParameters(), params,
+                              fast=fast, reference_labels=reference)
+    assert np.array_equal(first.rotations, again.rotations) and np.array_equal(first.rotations, alone.rotations)
+    assert targets.get(surfaces, 2, reference, lagging.rotations[2], lagging.translations[2], slow, radius) is kept
+    moved = lagging.rotations[2].copy()
+    moved[2] = _rot_z(STILL + 20.0)
+    assert targets.get(surfaces, 2, reference, moved, lagging.translations[2], slow, radius) is not kept
 
 
 def _rot_z(angle_deg: float) -> np.ndarray:

@@ -88,7 +88,7 @@ from .skeleton import (
 )
 from .smoothing import smooth_motion
 from .surface import frame_voxels, occupancy_crop, occupied_voxels
-from .tracking import TrackingParameters, fast_bodies, track_fast_bodies, tracking_fit
+from .tracking import TargetTrees, TrackingParameters, fast_bodies, track_fast_bodies, tracking_fit
 from .volumes import Grid, VolumeSequence
 
 #: What runs the per-frame stages (`mcubed.parallel`).
@@ -724,25 +724,30 @@ def _track_fast(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotio
     tracking from those joints is kept if it fits better.
     """
     reg, tracking = params.registration, params.tracking
+    # Every tracking and score below starts from the same slow bodies' poses:
+    # each frame's target is built once.
+    targets = TargetTrees()
     tracked = track_fast_bodies(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg, tracking,
-                                fast=fast, reference_labels=reference)
+                                fast=fast, reference_labels=reference, targets=targets)
     if tracked is motion or not tracking.free_joints:
         return tracked
     moving = fast & (skeleton.parents >= 0)
-    fit = tracking_fit(templates, surfaces, tracked, moving, reg, tracking, reference)
+    fit = tracking_fit(templates, surfaces, tracked, moving, reg, tracking, reference, targets)
     if fit <= tracking.refit_above:
         return tracked
     # Those joints were solved from registered poses that the fast bodies' fits
     # had lost, and a tracking anchored at them keeps them where they are.
     free = track_fast_bodies(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg,
-                             replace(tracking, anchor_weight=0.0), fast=fast, reference_labels=reference)
+                             replace(tracking, anchor_weight=0.0), fast=fast, reference_labels=reference,
+                             targets=targets)
     retry = skeleton_of(free)
     moved = np.linalg.norm(retry.joints - skeleton.joints, axis=1)[moving]
     if not np.array_equal(retry.parents, skeleton.parents) or moved.max() <= tracking.joint_move:
         return tracked
     again = track_fast_bodies(templates, surfaces, motion, retry.parents, retry.joints, reg, tracking,
-                              fast=fast, reference_labels=reference)
-    return again if tracking_fit(templates, surfaces, again, moving, reg, tracking, reference) < fit else tracked
+                              fast=fast, reference_labels=reference, targets=targets)
+    better = tracking_fit(templates, surfaces, again, moving, reg, tracking, reference, targets) < fit
+    return again if better else tracked
 
 
 def run(

@@ -167,9 +167,32 @@ def _target_tree(surfaces: FrameSurfaces, t: int, reference_labels: ReferenceLab
     return SurfaceTree(pts[free]) if free.any() else tree
 
 
+class TargetTrees:
+    """The fast bodies' target per frame (`_target_tree`), kept while the slow
+    bodies' poses stay what they were: the pipeline tracks the fast bodies and
+    scores the trackings several times from the same registered poses
+    (`mcubed.pipeline._track_fast`), and each frame's target is built once."""
+
+    def __init__(self):
+        self._kept: dict[int, tuple] = {}
+
+    def get(self, surfaces: FrameSurfaces, t: int, reference_labels: ReferenceLabels | None,
+            rotations: np.ndarray, translations: np.ndarray, slow: np.ndarray, radius: float) -> SurfaceTree:
+        kept = self._kept.get(t)
+        if kept is not None:
+            labels, r, tr, was_slow, was_radius, tree = kept
+            if (labels is reference_labels and was_radius == radius and np.array_equal(was_slow, slow)
+                    and np.array_equal(r, rotations[slow]) and np.array_equal(tr, translations[slow])):
+                return tree
+        tree = _target_tree(surfaces, t, reference_labels, rotations, translations, slow, radius)
+        self._kept[t] = (reference_labels, rotations[slow].copy(), translations[slow].copy(), slow.copy(), radius,
+                         tree)
+        return tree
+
+
 def tracking_fit(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotion, fast: np.ndarray,
                  reg: RegistrationParameters, params: TrackingParameters,
-                 reference_labels: ReferenceLabels | None = None) -> float:
+                 reference_labels: ReferenceLabels | None = None, targets: TargetTrees | None = None) -> float:
     """How well the fast bodies' poses fit: the fraction of their template points
     off the surface they are tracked on, averaged over bodies and frames (the
     tracking's own score, `track_fast_bodies`).
@@ -185,6 +208,9 @@ def tracking_fit(templates: Templates, surfaces: FrameSurfaces, motion: BodyMoti
     reg : RegistrationParameters
     params : TrackingParameters
     reference_labels : ReferenceLabels, optional
+    targets : TargetTrees, optional
+        Targets already built from these slow bodies' poses, and where to keep
+        those built here.
 
     Returns
     -------
@@ -196,8 +222,9 @@ def tracking_fit(templates: Templates, surfaces: FrameSurfaces, motion: BodyMoti
         return 0.0
     slow = np.flatnonzero(~fast)
     sub = templates.take(ids)
-    scores = [outlier_fraction(sub, _target_tree(surfaces, t, reference_labels, motion.rotations[t],
-                                                 motion.translations[t], slow, params.exclusive_radius),
+    targets = targets or TargetTrees()
+    scores = [outlier_fraction(sub, targets.get(surfaces, t, reference_labels, motion.rotations[t],
+                                                motion.translations[t], slow, params.exclusive_radius),
                                motion.rotations[t, ids], motion.translations[t, ids], reg.min_trim_voxels)
               for t in range(motion.n_frames) if len(surfaces.points[t])]
     return float(np.mean(scores)) if scores else 0.0
@@ -207,7 +234,8 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
                       parents: np.ndarray, joints: np.ndarray, reg: RegistrationParameters,
                       params: TrackingParameters, reference: int = 0,
                       fast: np.ndarray | None = None,
-                      reference_labels: ReferenceLabels | None = None) -> BodyMotion:
+                      reference_labels: ReferenceLabels | None = None,
+                      targets: TargetTrees | None = None) -> BodyMotion:
     """Poses of the fast bodies tracked down the skeleton (see the module notes).
 
     Parameters
@@ -226,6 +254,9 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
     reference_labels : ReferenceLabels, optional
         The reference frame's labelled voxels; with them, the surface the other
         bodies explain is taken out of the fast bodies' target.
+    targets : TargetTrees, optional
+        Targets already built from these slow bodies' poses, and where to keep
+        those built here.
 
     Returns
     -------
@@ -242,6 +273,7 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
     rot = motion.rotations.copy()
     trans = motion.translations.copy()
     slow = np.flatnonzero(~fast)
+    targets = targets or TargetTrees()
     turns = [rodrigues(np.radians(params.turn) * sign * np.eye(3)[axis])
              for axis in range(3) for sign in (1.0, -1.0)]
     icp = replace(reg, iterations=params.iterations)
@@ -253,7 +285,7 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
         before = prev - 1 if t > reference else prev + 1
         if len(surfaces.points[t]) == 0:
             continue
-        tree = _target_tree(surfaces, t, reference_labels, rot[t], trans[t], slow, params.exclusive_radius)
+        tree = targets.get(surfaces, t, reference_labels, rot[t], trans[t], slow, params.exclusive_radius)
         for level in levels:
             ids = level[fast[level]]
             if not ids.size:
