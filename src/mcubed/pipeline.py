@@ -78,6 +78,7 @@ from .registration import (
     Templates,
     register_sequence,
 )
+from .reliability import pose_reliability
 from .resolution import WorkingVolumes, working_volumes
 from .skeleton import (
     JOINT_METHODS,
@@ -663,6 +664,10 @@ def articulate(bodies: RegisteredBodies, samples: Samples, params: Parameters, e
     def skeleton_of(motion: BodyMotion, contact: np.ndarray | None = None) -> Skeleton:
         labels = [] if contact is not None else list(
             map_ordered(lambda t: label_frame(samples.points[t], reference, motion, t), contact_frames))
+        # Joints from the frames where both bodies' poses hold (`mcubed.reliability`):
+        # a lost limb's poses otherwise put its joint wherever they were lost.
+        reliability = pose_reliability(templates, surfaces, reference, motion, params.tracking.exclusive_radius,
+                                       reg.min_trim_voxels)
         return build_skeleton(
             motion,
             [samples.points[t] for t in contact_frames],
@@ -672,6 +677,7 @@ def articulate(bodies: RegisteredBodies, samples: Samples, params: Parameters, e
             sizes,
             frames=crops,
             contact=contact,
+            reliability=reliability,
         )
 
     skeleton = skeleton_of(motion)

@@ -26,7 +26,11 @@ Joint centres (``joints="motion"``, default)
     the least-squares point means nothing; if it also lies far from where the
     two bodies touch (beyond a third of the child's length), the contact
     centre is kept instead, so that whatever then tracks the child swings it
-    about the right place.
+    about the right place. A limb lost for a stretch of frames (a forearm
+    settled on the thigh it swings past) pulls the least-squares point off
+    even where its other frames hold one: given each pose's reliability
+    (`mcubed.reliability`), the joint is solved from the frames in which both
+    bodies' poses are about as reliable as at their best.
 
 Joint centres (``joints="paper"``)
     As in M³, per frame: points are grown along each ellipsoid's axes from its
@@ -45,6 +49,7 @@ from .bodies import BodyMotion
 from .fitting import _FORWARD_26
 from .labelling import lookup
 from .matching import Paths
+from .reliability import reliable_frames
 
 JOINT_METHODS = ("motion", "paper")
 
@@ -367,6 +372,19 @@ def _reference_gated(contact: np.ndarray, reference_points: np.ndarray, referenc
     return np.where(allowed, contact, 0)
 
 
+def _joint_frames(motion: BodyMotion, reliability: np.ndarray | None, parent: int, child: int,
+                  share: float) -> BodyMotion:
+    """The motion a joint is solved from: the frames where both bodies' poses
+    are reliable (`mcubed.reliability.reliable_frames`), or all of them."""
+    if reliability is None:
+        return motion
+    frames = reliable_frames(reliability[:, parent], reliability[:, child], share,
+                             max(10, int(np.ceil(0.1 * motion.n_frames))))
+    if frames is None:
+        return motion
+    return BodyMotion(motion.rotations[frames], motion.translations[frames])
+
+
 def build_skeleton(
     motion: BodyMotion,
     frame_points: list[np.ndarray],
@@ -378,6 +396,8 @@ def build_skeleton(
     contact: np.ndarray | None = None,
     unheld_residual: float = 5.0,
     unheld_offset: float = 1.0 / 3.0,
+    reliability: np.ndarray | None = None,
+    reliable_share: float = 0.8,
 ) -> Skeleton:
     """Topology and reference-frame joints of the identified bodies.
 
@@ -403,6 +423,12 @@ def build_skeleton(
         thickness and which lies farther than ``unheld_offset`` times the
         child's length from the contact centre is replaced by that centre
         (module notes; thickness and length as in `body_extent`).
+    reliability : ndarray [T, B], optional
+        `mcubed.reliability.pose_reliability` of ``motion``. Where given, each
+        joint is solved from the frames in which both of its bodies' poses
+        reach ``reliable_share`` of their own best (`reliable_frames`; all
+        frames when fewer than a tenth of them, or 10, are left); its residual
+        is still measured over every frame.
     """
     n = len(sizes)
     if contact is None:
@@ -430,7 +456,9 @@ def build_skeleton(
             other = ref[reference_labels == p].mean(axis=0)
             prior = 0.5 * (centroid + other)
         prior = np.asarray(prior, float)
-        joints[b], residuals[b], open_dirs = _solve_joint(motion, p, b, prior, 0.02, 3)
+        joints[b], _, open_dirs = _solve_joint(_joint_frames(motion, reliability, p, b, reliable_share),
+                                               p, b, prior, 0.02, 3)
+        residuals[b] = _joint_residual(motion, p, b, joints[b])
         length, thickness = body_extent(ref[m])
         if (residuals[b] > unheld_residual * thickness
                 and np.linalg.norm(joints[b] - prior) > unheld_offset * length):
