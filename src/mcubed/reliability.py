@@ -25,7 +25,6 @@ import numpy as np
 
 from .bodies import BodyMotion
 from .labelling import ReferenceLabels
-from .parallel import map_ordered
 from .registration import FrameSurfaces, Templates
 
 
@@ -59,24 +58,27 @@ def pose_reliability(templates: Templates, surfaces: FrameSurfaces, reference: R
         points).
     """
     n = templates.n_bodies
-    counts = np.bincount(templates.body, minlength=n).astype(float)
+    body, points = templates.body, templates.points
+    counts = np.bincount(body, minlength=n).astype(float)
 
     def one(t: int) -> np.ndarray:
-        pts = np.asarray(surfaces.points[t], dtype=float)
-        if not len(pts):
+        if not len(surfaces.points[t]):
             return np.zeros(n)
         rot, trans = motion.rotations[t], motion.translations[t]
-        # [B, S]: which bodies explain each surface voxel (R^T (x - t) in body b).
-        claims = np.stack([reference.depth(b, (pts - trans[b]) @ rot[b]) >= -radius for b in range(n)])
-        claimed = claims.sum(axis=0)
-        moved = np.einsum("pij,pj->pi", rot[templates.body], templates.points) + trans[templates.body]
+        moved = np.einsum("pij,pj->pi", rot[body], points) + trans[body]
         dist, near = surfaces.tree(t).query(moved)
-        others = claimed[near] - claims[templates.body, near]
+        # Only the surface voxels some template point landed nearest to matter.
+        hit, slot = np.unique(near, return_inverse=True)
+        pts = np.asarray(surfaces.points[t], dtype=float)[hit]
+        # [B, H]: which bodies explain each of them (R^T (x - t) in body b).
+        claims = np.stack([reference.depth(b, (pts - trans[b]) @ rot[b]) >= -radius for b in range(n)])
+        others = claims.sum(axis=0)[slot] - claims[body, slot]
         own = (dist <= tolerance) & (others == 0)
-        return np.bincount(templates.body, weights=own, minlength=n) / np.maximum(counts, 1.0)
+        return np.bincount(body, weights=own, minlength=n) / np.maximum(counts, 1.0)
 
-    # A frame is a few small NumPy calls and one k-d query: threads.
-    return np.stack(list(map_ordered(one, range(motion.n_frames))))
+    # In this thread: a frame is a few small NumPy calls and one k-d query, and
+    # two threads ran them more slowly than one (the GIL).
+    return np.stack([one(t) for t in range(motion.n_frames)])
 
 
 def reliable_frames(parent: np.ndarray, child: np.ndarray, share: float,
