@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from .bodies import BodyMotion
-from .labelling import ReferenceLabels
+from .labelling import ReferenceLabels, explained
 from .registration import FrameSurfaces, Templates
 
 
@@ -70,8 +70,8 @@ def pose_reliability(templates: Templates, surfaces: FrameSurfaces, reference: R
         # Only the surface voxels some template point landed nearest to matter.
         hit, slot = np.unique(near, return_inverse=True)
         pts = np.asarray(surfaces.points[t], dtype=float)[hit]
-        # [B, H]: which bodies explain each of them (R^T (x - t) in body b).
-        claims = np.stack([reference.depth(b, (pts - trans[b]) @ rot[b]) >= -radius for b in range(n)])
+        # [B, H]: which bodies explain each of them.
+        claims = np.stack([explained(pts, reference, rot, trans, [b], radius) for b in range(n)])
         others = claims.sum(axis=0)[slot] - claims[body, slot]
         own = (dist <= tolerance) & (others == 0)
         return np.bincount(body, weights=own, minlength=n) / np.maximum(counts, 1.0)

@@ -456,9 +456,11 @@ def build_skeleton(
             other = ref[reference_labels == p].mean(axis=0)
             prior = 0.5 * (centroid + other)
         prior = np.asarray(prior, float)
-        joints[b], _, open_dirs = _solve_joint(_joint_frames(motion, reliability, p, b, reliable_share),
-                                               p, b, prior, 0.02, 3)
-        residuals[b] = _joint_residual(motion, p, b, joints[b])
+        fit = _joint_frames(motion, reliability, p, b, reliable_share)
+        joints[b], residuals[b], open_dirs = _solve_joint(fit, p, b, prior, 0.02, 3)
+        if fit is not motion:
+            # The residual speaks for every frame, the unreliable ones too.
+            residuals[b] = _joint_residual(motion, p, b, joints[b])
         length, thickness = body_extent(ref[m])
         if (residuals[b] > unheld_residual * thickness
                 and np.linalg.norm(joints[b] - prior) > unheld_offset * length):
