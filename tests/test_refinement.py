@@ -73,3 +73,28 @@ def test_merge_joins_a_body_cut_in_two_and_keeps_its_moving_neighbour():
     again = merge_and_prune(*args, known=known)
     assert np.array_equal(again[0], new_labels) and np.array_equal(again[2], mapping)
     assert np.array_equal(again[1].rotations, new_motion.rotations)
+
+
+def test_a_moving_body_whose_own_registration_was_lost_is_not_joined():
+    """A rod turning against the block, whose own poses were lost (registered
+    off into empty space): the block's pose explains the rod no worse than those
+    lost poses, but a pose registered to the rod alone does, so the two stay
+    apart."""
+    angles = [0.0, 10.0, 20.0, 30.0, 20.0, 10.0]
+    scenes = [_rod_scene(a) for a in angles]
+    fv0 = frame_voxels(scenes[0][0])
+    occupied, surface = fv0.occupied, fv0.surface
+    labels = np.where(occupied[:, 0] < PIVOT[0] - 0.5, 0, 1)
+    rot = np.tile(np.eye(3), (len(angles), 2, 1, 1))
+    trans = np.zeros((len(angles), 2, 3))
+    trans[1:, 1] = [0.0, 0.0, 30.0]  # the rod's lost poses
+    motion = BodyMotion(rot, trans)
+    surfaces = FrameSurfaces([fv.occupied[fv.surface].astype(float) for fv in (frame_voxels(s) for s, _ in scenes)])
+    probe = list(range(1, len(angles)))
+    reg, params = RegistrationParameters(), RefineParameters()
+    u = inconsistency(occupied[surface].astype(float), labels[surface], motion, surfaces, probe, params.quantile)
+    assert (u[labels[surface] == 1] > params.min_voxels).mean() > 0.9  # lost indeed
+    new_labels, _, mapping = merge_and_prune(occupied, surface, fv0.surface_normals(), labels, motion, surfaces,
+                                             probe, reg, params)
+    assert mapping.tolist() == [0, 1]
+    assert np.array_equal(new_labels, labels)

@@ -303,7 +303,10 @@ def _one_body(points, normals, labels, small, large, motion, surfaces, probe, re
     the bodies' own poses: a region-wise test, since a part that turns about its
     own axis of symmetry shows only in its asymmetric minority of voxels.
     ``own_u`` is the inconsistency of every surface voxel under its own body's
-    pose, kept up to date by the caller.
+    pose, kept up to date by the caller. Where the larger body's pose leaves
+    more of the smaller one off than the merge allows, the smaller body's own
+    poses may have been lost: it is measured against poses registered to it
+    alone from the larger body's as well, whichever leave less of it off.
 
     Returns
     -------
@@ -327,16 +330,22 @@ def _one_body(points, normals, labels, small, large, motion, surfaces, probe, re
     # common pose will do (a shared pose only differs from the larger one's where
     # the larger body is itself ambiguous, i.e. symmetric, which this test
     # forgives since a symmetric surface stays on itself).
-    own_s = own_u[sel_s]
     by_l = inconsistency(points[sel_s], np.full(sel_s.size, large), motion, surfaces, probe, params.quantile)
-    extra_by_l = (by_l > tol).mean() - (own_s > tol).mean()
-    if extra_by_l > 0.25:
+    off_by_l = (by_l > tol).mean()
+    own_s = (own_u[sel_s] > tol).mean()
+    if off_by_l - own_s > 0.25:
         return False, sel_s, by_l
+    if off_by_l > params.merge_extra:
+        # The smaller body's own registration may have been lost, and a lost pose
+        # explains its surface no better than any other: it is measured against
+        # its best pose, its own or one registered alone from the larger body's.
+        own_s = min(own_s, _alone_off(points[sel_s], normals[sel_s], motion, large, surfaces, probe, reg,
+                                      params, tol))
     # The larger body's own pose is itself one pose for both: it adds nothing
     # unexplained to the larger body, so if it adds little to the smaller one the
     # test is passed without registering (most candidates are slivers the
     # identification split off a body).
-    if extra_by_l <= params.merge_extra:
+    if off_by_l - own_s <= params.merge_extra:
         return True, sel_s, by_l
     both = np.concatenate([sel_s, sel_l])
     tpl = Templates(points[both], normals[both], np.zeros(both.size, np.int64), 1)
@@ -351,11 +360,25 @@ def _one_body(points, normals, labels, small, large, motion, surfaces, probe, re
 
     joint = np.stack(list(map(shared, probe)))
     u_joint = np.quantile(joint, params.quantile, axis=0) > tol
-    u_own = own_u[both] > tol
     n_s = sel_s.size
-    extra_s = u_joint[:n_s].mean() - u_own[:n_s].mean()
-    extra_l = u_joint[n_s:].mean() - u_own[n_s:].mean()
+    extra_s = u_joint[:n_s].mean() - own_s
+    extra_l = u_joint[n_s:].mean() - (own_u[sel_l] > tol).mean()
     return bool(extra_s <= params.merge_extra and extra_l <= params.merge_extra), sel_s, by_l
+
+
+def _alone_off(points: np.ndarray, normals: np.ndarray, motion: BodyMotion, start: int, surfaces: FrameSurfaces,
+               probe: list[int], reg: RegistrationParameters, params: RefineParameters, tol: float) -> float:
+    """Share of a body's surface voxels (``points``) beyond ``tol`` of the surface
+    under poses registered to them alone, each frame from body ``start``'s pose."""
+    tpl = Templates(points, normals, np.zeros(len(points), np.int64), 1)
+
+    def one(t: int) -> np.ndarray:
+        tree = surfaces.tree(t)
+        r, tr, _ = register_frame(tpl, tree, motion.rotations[t, start][None], motion.translations[t, start][None],
+                                  reg)
+        return tree.query(points @ r[0].T + tr[0])[0]
+
+    return float((np.quantile(np.stack(list(map(one, probe))), params.quantile, axis=0) > tol).mean())
 
 
 def merge_and_prune(
