@@ -178,3 +178,25 @@ def test_all_starts_are_registered_at_once_and_the_best_kept_per_body():
         np.testing.assert_allclose(rot[b], one_by_one[k][0][b], rtol=0, atol=1e-9)
         np.testing.assert_allclose(trans[b], one_by_one[k][1][b], rtol=0, atol=1e-9)
     assert rotation_angle_deg(rot[1] @ turned.T) < 3.0
+
+
+def test_a_paddle_lost_by_the_search_is_found_again_at_a_pose_it_held_before():
+    # Out by 20° a frame, then back in one frame: 100° is beyond the turned
+    # starts, but the tracking fitted the paddle at 20° before.
+    angles = [0.0, 20.0, 40.0, 60.0, 80.0, 100.0, 120.0, 20.0]
+    frames = len(angles)
+    templates, surfaces = pivot_scene_surfaces([_scene(a) for a in angles], PIVOT[0])
+    truth = np.array([_rot_z(a) for a in angles])
+    rot = np.tile(np.eye(3), (frames, 2, 1, 1))
+    trans = np.zeros((frames, 2, 3))
+    rot[1:, 1] = truth[:-1]  # registration one frame behind
+    trans[:, 1] = PIVOT - np.einsum("tij,j->ti", rot[:, 1], PIVOT)
+    lagging = BodyMotion(rot, trans)
+    args = (templates, surfaces, lagging, np.array([-1, 0]), np.array([PIVOT, PIVOT]), RegistrationParameters())
+    fast = np.array([False, True])
+    tracked = track_fast_bodies(*args, TrackingParameters(), fast=fast)
+    for t in range(1, frames):
+        assert rotation_angle_deg(tracked.rotations[t, 1] @ truth[t].T) < 3.0, t
+    # Without the remembered poses, the last frame is lost.
+    forgetful = track_fast_bodies(*args, TrackingParameters(memory_starts=0), fast=fast)
+    assert rotation_angle_deg(forgetful.rotations[-1, 1] @ truth[-1].T) > 30.0

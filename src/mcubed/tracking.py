@@ -15,7 +15,12 @@ previous frame's pose relative to its parent, that relative pose turned by
 ``turn`` degrees either way about each axis, and the relative pose's constant-
 velocity prediction. The start whose result leaves the fewest template points
 off the frame's surface wins; the turned starts are only tried for bodies that
-the first three leave more than ``accept`` off the surface.
+the first three leave more than ``accept`` off the surface. A body that even
+those leave off is lost: the previous frame's pose put it on the wrong side of
+a turn too large to search around. It is searched again from the poses
+relative to its parent at which the tracking fitted it before (those unlike
+the others kept by half a ``turn``), since walks and gallops come back to
+their poses: ``memory_starts`` of them, spread over those kept.
 
 The fast bodies are fitted to what the others leave: a frame's surface voxels
 within ``exclusive_radius`` voxels of the other bodies' reference voxels,
@@ -102,6 +107,8 @@ class TrackingParameters:
     joint_move : float
         Voxels: the tracking from the joints solved again is only tried when
         one of them moved farther than this (less is within the joints' noise).
+    memory_starts : int
+        Starts from the poses a lost body fitted at before (0: none).
     """
 
     enabled: bool = True
@@ -114,6 +121,7 @@ class TrackingParameters:
     free_joints: bool = True
     refit_above: float = 0.1
     joint_move: float = 1.5
+    memory_starts: int = 4
 
 
 def fast_bodies(templates: Templates, motion: BodyMotion, params: TrackingParameters) -> np.ndarray:
@@ -151,6 +159,28 @@ def _best_start(templates: Templates, tree, starts: list[np.ndarray], joints: np
     score = outlier_fraction(copies, tree, r, tr, tol).reshape(k, n)
     pick = np.argmin(score, axis=0) * n + np.arange(n)
     return r[pick], tr[pick], score.reshape(-1)[pick]
+
+
+def _remembered(memory: dict[int, list[np.ndarray]], bodies: np.ndarray, parent_rot: np.ndarray,
+                count: int) -> list[np.ndarray]:
+    """Start rotations [n, 3, 3] from the bodies' remembered poses relative to
+    their parents, at most ``count``, spread evenly over those each has, under
+    the parents' rotations ``parent_rot`` [n, 3, 3]."""
+    kept = [memory[int(b)] for b in bodies]
+    n = min(count, max(len(k) for k in kept))
+    picks = [[k[int(round(i * (len(k) - 1) / max(n - 1, 1)))] for k in kept] for i in range(n)]
+    return [np.einsum("bij,bjk->bik", parent_rot, np.stack(p)) for p in picks]
+
+
+def _search_lost(sub: Templates, tree, lost: np.ndarray, starts: list[np.ndarray], joints: np.ndarray,
+                 targets: np.ndarray, icp: RegistrationParameters, params: TrackingParameters, tol: float,
+                 best_r: np.ndarray, best_t: np.ndarray, best: np.ndarray) -> None:
+    """`_best_start` of the ``lost`` bodies of ``sub`` from more ``starts``;
+    where it fits better, the poses and scores are replaced in place."""
+    r, tr, score = _best_start(sub.take(lost), tree, starts, joints[lost], targets[lost], icp, params, tol)
+    better = score < best[lost]
+    pick = lost[better]
+    best_r[pick], best_t[pick], best[pick] = r[better], tr[better], score[better]
 
 
 def _target_tree(surfaces: FrameSurfaces, t: int, reference_labels: ReferenceLabels | None,
@@ -280,6 +310,9 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
     levels = tree_levels(parents)
     t_count = rot.shape[0]
     order = [t for t in range(reference + 1, t_count)] + [t for t in range(reference - 1, -1, -1)]
+    # Poses relative to the parent at which each fast body fitted (module notes).
+    memory: dict[int, list[np.ndarray]] = {int(b): [] for b in np.flatnonzero(fast)}
+    spacing = 1.0 + 2.0 * np.cos(np.radians(params.turn / 2))  # trace of a turn by half the search's turn
     for t in order:
         prev = t - 1 if t > reference else t + 1
         before = prev - 1 if t > reference else prev + 1
@@ -302,14 +335,22 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
                 step = np.einsum("bij,bkj->bik", rel_prev, rel_before)
                 starts.append(np.einsum("bij,bjk,bkl->bil", rot[t, par], step, rel_prev))
             best_r, best_t, best = _best_start(sub, tree, starts, j, target, icp, params, reg.min_trim_voxels)
-            # Bodies that none of those fits: search around the previous relative pose.
+            # Bodies that none of those fits: search around the previous relative
+            # pose, then, for those still lost, from the poses they fitted at before.
+            found = (best_r, best_t, best)
             lost = np.flatnonzero(best > params.accept)
             if lost.size:
-                sub_l = sub.take(lost)
-                r, tr, score = _best_start(sub_l, tree, [base[lost] @ q for q in turns], j[lost], target[lost],
-                                           icp, params, reg.min_trim_voxels)
-                better = score < best[lost]
-                pick = lost[better]
-                best_r[pick], best_t[pick], best[pick] = r[better], tr[better], score[better]
+                _search_lost(sub, tree, lost, [base[lost] @ q for q in turns], j, target, icp, params,
+                             reg.min_trim_voxels, *found)
+            lost = np.array([i for i in np.flatnonzero(best > params.accept) if memory[int(ids[i])]], np.intp)
+            if lost.size and params.memory_starts > 0:
+                _search_lost(sub, tree, lost, _remembered(memory, ids[lost], rot[t, par[lost]], params.memory_starts),
+                             j, target, icp, params, reg.min_trim_voxels, *found)
             rot[t, ids], trans[t, ids] = best_r, best_t
+            for i in np.flatnonzero(best <= params.accept):
+                rel = rot[t, par[i]].T @ best_r[i]
+                kept = memory[int(ids[i])]
+                # Only poses unlike those kept: a gait's poses, once each.
+                if all(np.trace(q.T @ rel) < spacing for q in kept):
+                    kept.append(rel)
     return BodyMotion(rot, trans)
