@@ -339,8 +339,8 @@ def _one_body(points, normals, labels, small, large, motion, surfaces, probe, re
         # The smaller body's own registration may have been lost, and a lost pose
         # explains its surface no better than any other: it is measured against
         # its best pose, its own or one registered alone from the larger body's.
-        own_s = min(own_s, _alone_off(points[sel_s], normals[sel_s], motion, large, surfaces, probe, reg,
-                                      params, tol))
+        alone = _registered_distances(points[sel_s], normals[sel_s], motion, large, surfaces, probe, reg)
+        own_s = min(own_s, float((np.quantile(alone, params.quantile, axis=0) > tol).mean()))
     # The larger body's own pose is itself one pose for both: it adds nothing
     # unexplained to the larger body, so if it adds little to the smaller one the
     # test is passed without registering (most candidates are slivers the
@@ -348,17 +348,8 @@ def _one_body(points, normals, labels, small, large, motion, surfaces, probe, re
     if off_by_l - own_s <= params.merge_extra:
         return True, sel_s, by_l
     both = np.concatenate([sel_s, sel_l])
-    tpl = Templates(points[both], normals[both], np.zeros(both.size, np.int64), 1)
-
-    shared_reg = replace(reg, iterations=params.merge_iterations)
-
-    def shared(t: int) -> np.ndarray:
-        tree = surfaces.tree(t)
-        r, tr, _ = register_frame(tpl, tree, motion.rotations[t, large][None],
-                                  motion.translations[t, large][None], shared_reg)
-        return tree.query(points[both] @ r[0].T + tr[0])[0]
-
-    joint = np.stack(list(map(shared, probe)))
+    joint = _registered_distances(points[both], normals[both], motion, large, surfaces, probe,
+                                  replace(reg, iterations=params.merge_iterations))
     u_joint = np.quantile(joint, params.quantile, axis=0) > tol
     n_s = sel_s.size
     extra_s = u_joint[:n_s].mean() - own_s
@@ -366,10 +357,10 @@ def _one_body(points, normals, labels, small, large, motion, surfaces, probe, re
     return bool(extra_s <= params.merge_extra and extra_l <= params.merge_extra), sel_s, by_l
 
 
-def _alone_off(points: np.ndarray, normals: np.ndarray, motion: BodyMotion, start: int, surfaces: FrameSurfaces,
-               probe: list[int], reg: RegistrationParameters, params: RefineParameters, tol: float) -> float:
-    """Share of a body's surface voxels (``points``) beyond ``tol`` of the surface
-    under poses registered to them alone, each frame from body ``start``'s pose."""
+def _registered_distances(points: np.ndarray, normals: np.ndarray, motion: BodyMotion, start: int,
+                          surfaces: FrameSurfaces, probe: list[int], reg: RegistrationParameters) -> np.ndarray:
+    """Distances [P, N] from ``points`` to each probe frame's surface under one
+    pose registered to them there, from body ``start``'s pose."""
     tpl = Templates(points, normals, np.zeros(len(points), np.int64), 1)
 
     def one(t: int) -> np.ndarray:
@@ -378,7 +369,7 @@ def _alone_off(points: np.ndarray, normals: np.ndarray, motion: BodyMotion, star
                                   reg)
         return tree.query(points @ r[0].T + tr[0])[0]
 
-    return float((np.quantile(np.stack(list(map(one, probe))), params.quantile, axis=0) > tol).mean())
+    return np.stack(list(map(one, probe)))
 
 
 def merge_and_prune(
