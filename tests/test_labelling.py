@@ -38,3 +38,22 @@ def test_explained_points_follow_the_bodies_poses():
     turned = np.stack([quarter, np.eye(3)])
     assert list(explained(np.array([[-2.0, 2.0, 2.0], [2.0, 2.0, 2.0]]), ref, turned, translations, [0], 0.0)) == [
         True, False]
+
+
+def test_explained_looks_up_only_the_points_near_a_body_with_the_same_answers():
+    # Points on and around the turned fields, against every point looked up.
+    occupied, labels = _two_blocks()
+    ref = ReferenceLabels.from_points(occupied, labels, 2)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        axis = rng.normal(size=3)
+        angle = rng.uniform(0, np.pi)
+        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]]) / np.linalg.norm(axis)
+        r = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+        rotations = np.stack([r, r.T])
+        translations = rng.uniform(-5, 5, size=(2, 3))
+        points = rng.uniform(-25, 30, size=(4000, 3))
+        for b in (0, 1):
+            every = ref.depth(b, (points - translations[b]) @ rotations[b]) >= -2.0
+            assert every.any()
+            assert np.array_equal(explained(points, ref, rotations, translations, [b], 2.0), every)

@@ -233,11 +233,27 @@ def explained(points: np.ndarray, ref: ReferenceLabels, rotations: np.ndarray, t
     ndarray [N] bool
     """
     x = np.asarray(points, dtype=float)
+    cols = np.ascontiguousarray(x.T)
     out = np.zeros(len(x), dtype=bool)
     for b in bodies:
         r, tr = rotations[b], translations[b]
-        out |= ref.depth(b, (x - tr) @ r) >= -radius  # R^T (x - t)
+        sel = _in_field_box(cols, ref.fields[b], r, tr)
+        out[sel] |= ref.depth(b, (x[sel] - tr) @ r) >= -radius  # R^T (x - t)
     return out
+
+
+def _in_field_box(cols: np.ndarray, f: BodyField, r: np.ndarray, tr: np.ndarray) -> np.ndarray:
+    """Indices of the points (``cols`` [3, N]) inside the box around body field
+    ``f`` carried by the pose (r, tr): the only ones its field can score. The
+    box is grown by a voxel, more than the half voxel by which a point rounds
+    onto the field."""
+    corners = f.lo + _CORNERS * (np.array(f.values.shape) - 1)
+    moved = corners @ r.T + tr
+    lo, hi = moved.min(axis=0) - 1, moved.max(axis=0) + 1
+    in_box = (cols[0] >= lo[0]) & (cols[0] <= hi[0])
+    for axis in (1, 2):
+        in_box &= (cols[axis] >= lo[axis]) & (cols[axis] <= hi[axis])
+    return np.flatnonzero(in_box)
 
 
 def label_frame(occupied: np.ndarray, ref: ReferenceLabels, motion: BodyMotion, t: int) -> np.ndarray:
@@ -263,13 +279,7 @@ def label_frame(occupied: np.ndarray, ref: ReferenceLabels, motion: BodyMotion, 
     for b, f in enumerate(ref.fields):
         r, tr = motion.rotations[t, b], motion.translations[t, b]
         # Only voxels inside the body's field, carried to frame t, can score.
-        corners = f.lo + _CORNERS * (np.array(f.values.shape) - 1)
-        moved = corners @ r.T + tr
-        lo, hi = moved.min(axis=0) - 1, moved.max(axis=0) + 1
-        in_box = (cols[0] >= lo[0]) & (cols[0] <= hi[0])
-        for axis in (1, 2):
-            in_box &= (cols[axis] >= lo[axis]) & (cols[axis] <= hi[axis])
-        sel = np.flatnonzero(in_box)
+        sel = _in_field_box(cols, f, r, tr)
         if sel.size == 0:
             continue
         d = ref.depth(b, (x[sel] - tr) @ r)  # R^T (x - t)
