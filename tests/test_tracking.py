@@ -8,7 +8,14 @@ from analytic import pivot_scene_surfaces, rotation_angle_deg
 from mcubed.bodies import BodyMotion
 from mcubed.labelling import ReferenceLabels
 from mcubed.registration import FrameSurfaces, RegistrationParameters, Templates
-from mcubed.tracking import TargetTrees, TrackingParameters, fast_bodies, track_fast_bodies, tracking_fit
+from mcubed.tracking import (
+    TargetTrees,
+    TrackingParameters,
+    fast_bodies,
+    lost_bodies,
+    track_fast_bodies,
+    tracking_fit,
+)
 from mcubed.surface import frame_voxels
 
 SHAPE = (80, 80, 40)
@@ -75,6 +82,36 @@ def test_slow_bodies_are_left_alone():
 
 
 STILL = 52.0  # degrees: the still paddle, between the swinging one's poses
+
+
+def test_a_slow_body_whose_registration_was_lost_is_tracked():
+    # 5° a frame, slow enough for registration, which lost the paddle at frame
+    # 2 all the same: from there on it is held 60° off, where it fits nothing.
+    angles = [0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0]
+    frames = len(angles)
+    templates, surfaces = pivot_scene_surfaces([_scene(a) for a in angles], PIVOT[0])  # block 0, paddle 1
+    truth = np.array([[[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]]
+                      for a in np.radians(angles)])
+    rot = np.tile(np.eye(3), (frames, 2, 1, 1))
+    trans = np.zeros((frames, 2, 3))
+    rot[:, 1] = truth
+    rot[2:, 1] = _rot_z(60.0)
+    trans[:, 1] = PIVOT - np.einsum("tij,j->ti", rot[:, 1], PIVOT)
+    registered = BodyMotion(rot, trans)
+    params = TrackingParameters()
+    reg = RegistrationParameters()
+    assert not fast_bodies(templates, registered, params).any()  # it hardly moves
+    lost = lost_bodies(templates, surfaces, registered, reg.min_trim_voxels, params)
+    assert list(lost) == [False, True]
+    truly = BodyMotion(np.stack([np.tile(np.eye(3), (frames, 1, 1)), truth], axis=1),
+                       np.stack([np.zeros((frames, 3)), PIVOT - np.einsum("tij,j->ti", truth, PIVOT)], axis=1))
+    assert not lost_bodies(templates, surfaces, truly, reg.min_trim_voxels, params).any()
+    assert not lost_bodies(templates, surfaces, registered, reg.min_trim_voxels,
+                           TrackingParameters(lost_above=1.0)).any()
+    tracked = track_fast_bodies(templates, surfaces, registered, np.array([-1, 0]), np.array([PIVOT, PIVOT]), reg,
+                                params, fast=lost)
+    for t in range(1, frames):
+        assert rotation_angle_deg(tracked.rotations[t, 1] @ truth[t].T) < 3.0, t
 
 
 def _two_paddle_scene(angle_deg: float) -> np.ndarray:
@@ -200,3 +237,7 @@ def test_a_paddle_lost_by_the_search_is_found_again_at_a_pose_it_held_before():
     # Without the remembered poses, the last frame is lost.
     forgetful = track_fast_bodies(*args, TrackingParameters(memory_starts=0), fast=fast)
     assert rotation_angle_deg(forgetful.rotations[-1, 1] @ truth[-1].T) > 30.0
+    # Nor is it found when it is tracked but not searched for (a slow lost body).
+    unsearched = track_fast_bodies(*args, TrackingParameters(), fast=fast, searched=np.zeros(2, bool))
+    assert rotation_angle_deg(unsearched.rotations[-1, 1] @ truth[-1].T) > 30.0
+    assert rotation_angle_deg(unsearched.rotations[1, 1] @ truth[1].T) < 3.0  # tracked all the same

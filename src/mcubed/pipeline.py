@@ -89,7 +89,7 @@ from .skeleton import (
 )
 from .smoothing import smooth_motion
 from .surface import frame_voxels, occupancy_crop, occupied_voxels
-from .tracking import TargetTrees, TrackingParameters, fast_bodies, track_fast_bodies, tracking_fit
+from .tracking import TargetTrees, TrackingParameters, fast_bodies, lost_bodies, track_fast_bodies, tracking_fit
 from .volumes import Grid, VolumeSequence
 
 #: What runs the per-frame stages (`mcubed.parallel`).
@@ -681,10 +681,14 @@ def articulate(bodies: RegisteredBodies, samples: Samples, params: Parameters, e
         )
 
     skeleton = skeleton_of(motion)
-    # Bodies too fast for frame-by-frame registration are tracked down the
-    # skeleton, and the joints solved again from their new motion.
-    fast = fast_bodies(templates, motion, params.tracking)
-    tracked = _track_fast(templates, surfaces, motion, skeleton, skeleton_of, fast, reference, params)
+    # Bodies too fast for frame-by-frame registration, or whose registration
+    # was lost, are tracked down the skeleton, and the joints solved again
+    # from their new motion.
+    # Only the fast ones are searched for from turned and remembered poses: a
+    # slow body is found again from its previous frame's pose.
+    searched = fast_bodies(templates, motion, params.tracking)
+    fast = searched | lost_bodies(templates, surfaces, motion, reg.min_trim_voxels, params.tracking)
+    tracked = _track_fast(templates, surfaces, motion, skeleton, skeleton_of, fast, reference, params, searched)
     if tracked is not motion:
         motion = tracked
         skeleton = skeleton_of(motion)
@@ -721,7 +725,7 @@ def articulate(bodies: RegisteredBodies, samples: Samples, params: Parameters, e
 
 def _track_fast(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotion, skeleton: Skeleton,
                 skeleton_of: Callable[[BodyMotion], Skeleton], fast: np.ndarray, reference: ReferenceLabels,
-                params: Parameters) -> BodyMotion:
+                params: Parameters, searched: np.ndarray | None = None) -> BodyMotion:
     """The fast bodies tracked down the skeleton (`mcubed.tracking`); the same
     ``motion`` when none is fast.
 
@@ -734,7 +738,7 @@ def _track_fast(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotio
     # each frame's target is built once.
     targets = TargetTrees()
     tracked = track_fast_bodies(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg, tracking,
-                                fast=fast, reference_labels=reference, targets=targets)
+                                fast=fast, searched=searched, reference_labels=reference, targets=targets)
     if tracked is motion or not tracking.free_joints:
         return tracked
     moving = fast & (skeleton.parents >= 0)
@@ -744,14 +748,14 @@ def _track_fast(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotio
     # Those joints were solved from registered poses that the fast bodies' fits
     # had lost, and a tracking anchored at them keeps them where they are.
     free = track_fast_bodies(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg,
-                             replace(tracking, anchor_weight=0.0), fast=fast, reference_labels=reference,
-                             targets=targets)
+                             replace(tracking, anchor_weight=0.0), fast=fast, searched=searched,
+                             reference_labels=reference, targets=targets)
     retry = skeleton_of(free)
     moved = np.linalg.norm(retry.joints - skeleton.joints, axis=1)[moving]
     if not np.array_equal(retry.parents, skeleton.parents) or moved.max() <= tracking.joint_move:
         return tracked
     again = track_fast_bodies(templates, surfaces, motion, retry.parents, retry.joints, reg, tracking,
-                              fast=fast, reference_labels=reference, targets=targets)
+                              fast=fast, searched=searched, reference_labels=reference, targets=targets)
     better = tracking_fit(templates, surfaces, again, moving, reg, tracking, reference, targets) < fit
     return again if better else tracked
 

@@ -49,6 +49,15 @@ untouched, at no cost. On the
 horse at 128³ it brought the mesh error from 100.5 to 68.0 ‰ when it was added
 (one rigid motion of the whole mesh: 80.7 ‰; `benchmarks/bench_shared.py` gives
 today's figure).
+
+A body whose registration was lost is tracked too, however little its poses
+move: once lost, registration follows wherever the lost poses lead, at its own
+pace. It is lost when its registered poses leave more than ``lost_above`` of its
+template off the surface in half of the frames or more (`lost_bodies`). On
+the built-in human at 128³ (seed 0) no body is (at most 0.08 of a template
+off in half of the frames); on the quadruped (seed 0) four are, at 0.11 to
+0.30; on the horse at 96³ the body holding both hind legs is, at 0.35, as are
+two fast legs.
 """
 
 from __future__ import annotations
@@ -109,6 +118,10 @@ class TrackingParameters:
         one of them moved farther than this (less is within the joints' noise).
     memory_starts : int
         Starts from the poses a lost body fitted at before (0: none).
+    lost_above : float
+        Bodies whose registered poses leave more than this fraction of their
+        template off the surface in half of the frames or more are lost, and
+        tracked however slowly they seem to move (`lost_bodies`; 1: none).
     """
 
     enabled: bool = True
@@ -122,6 +135,7 @@ class TrackingParameters:
     refit_above: float = 0.1
     joint_move: float = 1.5
     memory_starts: int = 4
+    lost_above: float = 0.1
 
 
 def fast_bodies(templates: Templates, motion: BodyMotion, params: TrackingParameters) -> np.ndarray:
@@ -139,6 +153,19 @@ def fast_bodies(templates: Templates, motion: BodyMotion, params: TrackingParame
         step = np.linalg.norm(np.diff(centre, axis=0), axis=1)
         fast[b] = np.quantile(step, 0.9) > params.fast_step * thickness
     return fast
+
+
+def lost_bodies(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotion, tol: float,
+                params: TrackingParameters) -> np.ndarray:
+    """Mask [B] of the bodies whose poses leave more than ``lost_above`` of their
+    template farther than ``tol`` voxels from the frame's surface
+    (`outlier_fraction`) in at least half of the frames."""
+    frames = [t for t in range(motion.n_frames) if len(surfaces.points[t])]
+    if params.lost_above >= 1.0 or not frames:
+        return np.zeros(templates.n_bodies, bool)
+    off = np.stack([outlier_fraction(templates, surfaces.tree(t), motion.rotations[t], motion.translations[t], tol)
+                    for t in frames])
+    return np.median(off, axis=0) > params.lost_above
 
 
 def _best_start(templates: Templates, tree, starts: list[np.ndarray], joints: np.ndarray, targets: np.ndarray,
@@ -265,7 +292,8 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
                       params: TrackingParameters, reference: int = 0,
                       fast: np.ndarray | None = None,
                       reference_labels: ReferenceLabels | None = None,
-                      targets: TargetTrees | None = None) -> BodyMotion:
+                      targets: TargetTrees | None = None,
+                      searched: np.ndarray | None = None) -> BodyMotion:
     """Poses of the fast bodies tracked down the skeleton (see the module notes).
 
     Parameters
@@ -287,6 +315,9 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
     targets : TargetTrees, optional
         Targets already built from these slow bodies' poses, and where to keep
         those built here.
+    searched : ndarray [B] bool, optional
+        The bodies searched for from turned and remembered poses when the
+        first starts leave them off the surface (default: every tracked body).
 
     Returns
     -------
@@ -300,6 +331,7 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
     fast = fast & (parents >= 0)
     if not fast.any():
         return motion
+    searched = fast if searched is None else searched & fast
     rot = motion.rotations.copy()
     trans = motion.translations.copy()
     slow = np.flatnonzero(~fast)
@@ -338,11 +370,12 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
             # Bodies that none of those fits: search around the previous relative
             # pose, then, for those still lost, from the poses they fitted at before.
             found = (best_r, best_t, best)
-            lost = np.flatnonzero(best > params.accept)
+            lost = np.flatnonzero((best > params.accept) & searched[ids])
             if lost.size:
                 _search_lost(sub, tree, lost, [base[lost] @ q for q in turns], j, target, icp, params,
                              reg.min_trim_voxels, *found)
-            lost = np.array([i for i in np.flatnonzero(best > params.accept) if memory[int(ids[i])]], np.intp)
+            lost = np.array([i for i in np.flatnonzero((best > params.accept) & searched[ids]) if memory[int(ids[i])]],
+                            np.intp)
             if lost.size and params.memory_starts > 0:
                 _search_lost(sub, tree, lost, _remembered(memory, ids[lost], rot[t, par[lost]], params.memory_starts),
                              j, target, icp, params, reg.min_trim_voxels, *found)
