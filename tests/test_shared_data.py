@@ -113,9 +113,10 @@ def test_horse_gallop_gives_a_plausible_skeleton(horse96):
     assert np.count_nonzero(result.joint_parents == 0) >= 3
 
 
-@pytest.mark.xfail(reason="at 96³ both hind legs' upper parts come out in one body on some machines "
-                          "(118 per mille there; docs/results.md, stop 24)", strict=False)
 def test_horse_gallop_96_bodies_move_the_mesh_better_than_one_rigid_motion(horse96):
+    """At 96³ both hind legs' upper parts come out in one body on some machines,
+    whose registration is lost: tracked as a lost body, it moves the mesh to
+    61.7 per mille (117.9 before, on the machine of stops 24-25)."""
     from mcubed.evaluate import mesh_reconstruction
 
     mesh, occupancy, grid, result = horse96

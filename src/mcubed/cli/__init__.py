@@ -140,8 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="skip the search for bodies identification missed")
     skel = run.add_argument_group("step 4: skeleton")
     skel.add_argument("--no-tracking", action="store_true",
-                      help="do not track bodies that move over twice their thickness per frame "
-                           "down the skeleton (mcubed.tracking)")
+                      help="do not track bodies that move over twice their thickness per frame, "
+                           "or whose registration was lost, down the skeleton (mcubed.tracking)")
     skel.add_argument("--no-articulation", action="store_true",
                       help="keep every body's own registered poses instead of registering them again "
                            "with the joints held together (mcubed.articulation)")
