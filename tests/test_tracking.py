@@ -35,19 +35,24 @@ def _scene(angle_deg: float) -> np.ndarray:
     return (block | paddle).reshape(SHAPE)
 
 
+def _about_pivot(paddle: np.ndarray) -> BodyMotion:
+    """The block still and the paddle turned by ``paddle`` [T, 3, 3] about PIVOT."""
+    frames = len(paddle)
+    rot = np.tile(np.eye(3), (frames, 2, 1, 1))
+    trans = np.zeros((frames, 2, 3))
+    rot[:, 1] = paddle
+    trans[:, 1] = PIVOT - np.einsum("tij,j->ti", paddle, PIVOT)
+    return BodyMotion(rot, trans)
+
+
 def test_a_paddle_swinging_faster_than_registration_follows_is_tracked():
     # Out and back, 35° a frame: its centre moves over twice its thickness.
     angles = [0.0, 35.0, 70.0, 105.0, 70.0, 35.0, 0.0, -35.0]
     frames = len(angles)
     templates, surfaces = pivot_scene_surfaces([_scene(a) for a in angles], PIVOT[0])  # block 0, paddle 1
-    truth = np.array([[[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]]
-                      for a in np.radians(angles)])
+    truth = np.array([_rot_z(a) for a in angles])
     # Registration one frame behind: every pose is the previous frame's.
-    rot = np.tile(np.eye(3), (frames, 2, 1, 1))
-    trans = np.zeros((frames, 2, 3))
-    rot[1:, 1] = truth[:-1]
-    trans[:, 1] = PIVOT - np.einsum("tij,j->ti", rot[:, 1], PIVOT)
-    lagging = BodyMotion(rot, trans)
+    lagging = _about_pivot(np.concatenate([np.eye(3)[None], truth[:-1]]))
     params = TrackingParameters()
     assert list(fast_bodies(templates, lagging, params)) == [False, True]
     parents = np.array([-1, 0])
@@ -90,22 +95,14 @@ def test_a_slow_body_whose_registration_was_lost_is_tracked():
     angles = [0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0]
     frames = len(angles)
     templates, surfaces = pivot_scene_surfaces([_scene(a) for a in angles], PIVOT[0])  # block 0, paddle 1
-    truth = np.array([[[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]]
-                      for a in np.radians(angles)])
-    rot = np.tile(np.eye(3), (frames, 2, 1, 1))
-    trans = np.zeros((frames, 2, 3))
-    rot[:, 1] = truth
-    rot[2:, 1] = _rot_z(60.0)
-    trans[:, 1] = PIVOT - np.einsum("tij,j->ti", rot[:, 1], PIVOT)
-    registered = BodyMotion(rot, trans)
+    truth = np.array([_rot_z(a) for a in angles])
+    registered = _about_pivot(np.concatenate([truth[:2], np.tile(_rot_z(60.0), (frames - 2, 1, 1))]))
     params = TrackingParameters()
     reg = RegistrationParameters()
     assert not fast_bodies(templates, registered, params).any()  # it hardly moves
     lost = lost_bodies(templates, surfaces, registered, reg.min_trim_voxels, params)
     assert list(lost) == [False, True]
-    truly = BodyMotion(np.stack([np.tile(np.eye(3), (frames, 1, 1)), truth], axis=1),
-                       np.stack([np.zeros((frames, 3)), PIVOT - np.einsum("tij,j->ti", truth, PIVOT)], axis=1))
-    assert not lost_bodies(templates, surfaces, truly, reg.min_trim_voxels, params).any()
+    assert not lost_bodies(templates, surfaces, _about_pivot(truth), reg.min_trim_voxels, params).any()
     assert not lost_bodies(templates, surfaces, registered, reg.min_trim_voxels,
                            TrackingParameters(lost_above=1.0)).any()
     tracked = track_fast_bodies(templates, surfaces, registered, np.array([-1, 0]), np.array([PIVOT, PIVOT]), reg,
@@ -224,11 +221,7 @@ def test_a_paddle_lost_by_the_search_is_found_again_at_a_pose_it_held_before():
     frames = len(angles)
     templates, surfaces = pivot_scene_surfaces([_scene(a) for a in angles], PIVOT[0])
     truth = np.array([_rot_z(a) for a in angles])
-    rot = np.tile(np.eye(3), (frames, 2, 1, 1))
-    trans = np.zeros((frames, 2, 3))
-    rot[1:, 1] = truth[:-1]  # registration one frame behind
-    trans[:, 1] = PIVOT - np.einsum("tij,j->ti", rot[:, 1], PIVOT)
-    lagging = BodyMotion(rot, trans)
+    lagging = _about_pivot(np.concatenate([np.eye(3)[None], truth[:-1]]))  # registration one frame behind
     args = (templates, surfaces, lagging, np.array([-1, 0]), np.array([PIVOT, PIVOT]), RegistrationParameters())
     fast = np.array([False, True])
     tracked = track_fast_bodies(*args, TrackingParameters(), fast=fast)

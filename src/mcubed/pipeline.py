@@ -683,22 +683,21 @@ def articulate(bodies: RegisteredBodies, samples: Samples, params: Parameters, e
     skeleton = skeleton_of(motion)
     # Bodies too fast for frame-by-frame registration, or whose registration
     # was lost, are tracked down the skeleton, and the joints solved again
-    # from their new motion.
-    # Only the fast ones are searched for from turned and remembered poses: a
-    # slow body is found again from its previous frame's pose.
-    searched = fast_bodies(templates, motion, params.tracking)
-    fast = searched | lost_bodies(templates, surfaces, motion, reg.min_trim_voxels, params.tracking)
-    tracked = _track_fast(templates, surfaces, motion, skeleton, skeleton_of, fast, reference, params, searched)
+    # from their new motion. Only the fast ones are searched for from turned
+    # and remembered poses: a slow body is found again from its previous pose.
+    fast = fast_bodies(templates, motion, params.tracking)
+    to_track = fast | lost_bodies(templates, surfaces, motion, reg.min_trim_voxels, params.tracking)
+    tracked = _track_fast(templates, surfaces, motion, skeleton, skeleton_of, to_track, reference, params, fast)
     if tracked is not motion:
         motion = tracked
         skeleton = skeleton_of(motion)
     # Thin limbs' poses, registered body by body, disagree at their joints:
     # registered again with the joints held together, and the joints solved
-    # again from those poses (`mcubed.articulation`). The fast bodies keep the
-    # poses the tracking gave them, anchored already.
+    # again from those poses (`mcubed.articulation`). The tracked bodies keep
+    # the poses the tracking gave them, anchored already.
     if params.joints != "paper":
         articulated = register_articulated(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg,
-                                           params.articulation, engine=engine, show=show, keep=fast)
+                                           params.articulation, engine=engine, show=show, keep=to_track)
         if articulated is not motion:
             # The same bodies touch: only the joints are solved again.
             motion = articulated
@@ -726,8 +725,9 @@ def articulate(bodies: RegisteredBodies, samples: Samples, params: Parameters, e
 def _track_fast(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotion, skeleton: Skeleton,
                 skeleton_of: Callable[[BodyMotion], Skeleton], fast: np.ndarray, reference: ReferenceLabels,
                 params: Parameters, searched: np.ndarray | None = None) -> BodyMotion:
-    """The fast bodies tracked down the skeleton (`mcubed.tracking`); the same
-    ``motion`` when none is fast.
+    """The bodies ``fast`` (fast or lost) tracked down the skeleton
+    (`mcubed.tracking`; ``searched``: those also searched for from turned and
+    remembered poses); the same ``motion`` when there are none.
 
     Where the tracking fits poorly, their joints are solved again from a
     tracking without the joint anchor (``skeleton_of`` of that motion), and the
