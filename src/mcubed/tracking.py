@@ -57,7 +57,9 @@ template off the surface in half of the frames or more (`lost_bodies`). On
 the built-in human at 128³ (seed 0) no body is (at most 0.08 of a template
 off in half of the frames); on the quadruped (seed 0) four are, at 0.11 to
 0.30; on the horse at 96³ the body holding both hind legs is, at 0.35, as are
-two fast legs.
+two fast legs. The pipeline searches for only the fast bodies from the turned
+and remembered starts (``searched``): a slow body is found again from its
+previous pose, and the searches tripled the quadruped's tracking time.
 """
 
 from __future__ import annotations
