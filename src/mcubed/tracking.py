@@ -59,7 +59,7 @@ off in half of the frames); on the quadruped (seed 0) four are, at 0.11 to
 0.30; on the horse at 96³ the body holding both hind legs is, at 0.35, as are
 two fast legs. The pipeline searches for only the fast bodies from the turned
 and remembered starts (``searched``): a slow body is found again from its
-previous pose, and the searches tripled the quadruped's tracking time.
+previous pose, and the searches nearly doubled the quadruped's tracking time.
 """
 
 from __future__ import annotations
