@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mcubed.bodies import BodyMotion
 from mcubed.registration import FrameSurfaces, Templates
 from mcubed.surface import frame_voxels
 
@@ -116,3 +117,14 @@ def pivot_scene_surfaces(volumes: list[np.ndarray], pivot_x: float):
     templates = Templates.from_labels(surf, fv0.surface_normals(), labels, 2, 400)
     surfaces = FrameSurfaces([fv.occupied[fv.surface].astype(float) for fv in map(frame_voxels, volumes)])
     return templates, surfaces
+
+
+def pivot_scene_motion(limb: np.ndarray, pivot: np.ndarray) -> BodyMotion:
+    """Poses of a `pivot_scene_surfaces` scene: the block still, the limb turned
+    by ``limb`` [T, 3, 3] about ``pivot``."""
+    frames = len(limb)
+    rot = np.tile(np.eye(3), (frames, 2, 1, 1))
+    trans = np.zeros((frames, 2, 3))
+    rot[:, 1] = limb
+    trans[:, 1] = pivot - np.einsum("tij,j->ti", limb, pivot)
+    return BodyMotion(rot, trans)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from analytic import pivot_scene_surfaces
+from analytic import pivot_scene_motion, pivot_scene_surfaces
 
 from mcubed.articulation import (
     ArticulationParameters,
@@ -42,15 +42,6 @@ def _setup():
     return templates, surfaces, truth
 
 
-def _true_motion(truth: np.ndarray) -> BodyMotion:
-    frames = len(truth)
-    rot = np.tile(np.eye(3), (frames, 2, 1, 1))
-    trans = np.zeros((frames, 2, 3))
-    rot[:, 1] = truth
-    trans[:, 1] = PIVOT - np.einsum("tij,j->ti", truth, PIVOT)
-    return BodyMotion(rot, trans)
-
-
 def test_tree_levels():
     parents = np.array([-1, 0, 1, 0, 3, 4])
     levels = tree_levels(parents)
@@ -60,7 +51,7 @@ def test_tree_levels():
 
 def test_a_pose_that_slid_off_its_joint_is_brought_back():
     templates, surfaces, truth = _setup()
-    motion = _true_motion(truth)
+    motion = pivot_scene_motion(truth, PIVOT)
     # The rod's registered poses slid 2.5 voxels along it and turned 6° off
     # the truth (what a thin limb's registration does beside phantom volume).
     rot, trans = motion.rotations.copy(), motion.translations.copy()
@@ -89,7 +80,7 @@ def test_a_pose_that_slid_off_its_joint_is_brought_back():
 
 def test_poses_that_agree_at_their_joints_are_kept():
     templates, surfaces, truth = _setup()
-    motion = _true_motion(truth)
+    motion = pivot_scene_motion(truth, PIVOT)
     parents = np.array([-1, 0])
     joints = np.array([PIVOT, PIVOT])
     out = register_articulated(templates, surfaces, motion, parents, joints, RegistrationParameters(),
@@ -103,7 +94,7 @@ def test_poses_that_agree_at_their_joints_are_kept():
 
 def test_kept_bodies_are_not_registered():
     templates, surfaces, truth = _setup()
-    motion = _true_motion(truth)
+    motion = pivot_scene_motion(truth, PIVOT)
     rot = motion.rotations.copy()
     rot[1:, 1] = np.einsum("tij,jk->tik", truth[1:], _turn(8.0))  # 8° off: would be registered
     start = BodyMotion(rot, motion.translations)
@@ -114,7 +105,7 @@ def test_kept_bodies_are_not_registered():
 
 def test_the_same_poses_on_any_number_of_workers():
     templates, surfaces, truth = _setup()
-    motion = _true_motion(truth)
+    motion = pivot_scene_motion(truth, PIVOT)
     rot = motion.rotations.copy()
     rot[1:, 1] = np.einsum("tij,jk->tik", truth[1:], _turn(8.0))
     start = BodyMotion(rot, motion.translations)

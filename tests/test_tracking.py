@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from analytic import pivot_scene_surfaces, rotation_angle_deg
+from analytic import pivot_scene_motion, pivot_scene_surfaces, rotation_angle_deg
 
 from mcubed.bodies import BodyMotion
 from mcubed.labelling import ReferenceLabels
@@ -35,16 +35,6 @@ def _scene(angle_deg: float) -> np.ndarray:
     return (block | paddle).reshape(SHAPE)
 
 
-def _about_pivot(paddle: np.ndarray) -> BodyMotion:
-    """The block still and the paddle turned by ``paddle`` [T, 3, 3] about PIVOT."""
-    frames = len(paddle)
-    rot = np.tile(np.eye(3), (frames, 2, 1, 1))
-    trans = np.zeros((frames, 2, 3))
-    rot[:, 1] = paddle
-    trans[:, 1] = PIVOT - np.einsum("tij,j->ti", paddle, PIVOT)
-    return BodyMotion(rot, trans)
-
-
 def test_a_paddle_swinging_faster_than_registration_follows_is_tracked():
     # Out and back, 35° a frame: its centre moves over twice its thickness.
     angles = [0.0, 35.0, 70.0, 105.0, 70.0, 35.0, 0.0, -35.0]
@@ -52,7 +42,7 @@ def test_a_paddle_swinging_faster_than_registration_follows_is_tracked():
     templates, surfaces = pivot_scene_surfaces([_scene(a) for a in angles], PIVOT[0])  # block 0, paddle 1
     truth = np.array([_rot_z(a) for a in angles])
     # Registration one frame behind: every pose is the previous frame's.
-    lagging = _about_pivot(np.concatenate([np.eye(3)[None], truth[:-1]]))
+    lagging = pivot_scene_motion(np.concatenate([np.eye(3)[None], truth[:-1]]), PIVOT)
     params = TrackingParameters()
     assert list(fast_bodies(templates, lagging, params)) == [False, True]
     parents = np.array([-1, 0])
@@ -96,13 +86,13 @@ def test_a_slow_body_whose_registration_was_lost_is_tracked():
     frames = len(angles)
     templates, surfaces = pivot_scene_surfaces([_scene(a) for a in angles], PIVOT[0])  # block 0, paddle 1
     truth = np.array([_rot_z(a) for a in angles])
-    registered = _about_pivot(np.concatenate([truth[:2], np.tile(_rot_z(60.0), (frames - 2, 1, 1))]))
+    registered = pivot_scene_motion(np.concatenate([truth[:2], np.tile(_rot_z(60.0), (frames - 2, 1, 1))]), PIVOT)
     params = TrackingParameters()
     reg = RegistrationParameters()
     assert not fast_bodies(templates, registered, params).any()  # it hardly moves
     lost = lost_bodies(templates, surfaces, registered, reg.min_trim_voxels, params)
     assert list(lost) == [False, True]
-    assert not lost_bodies(templates, surfaces, _about_pivot(truth), reg.min_trim_voxels, params).any()
+    assert not lost_bodies(templates, surfaces, pivot_scene_motion(truth, PIVOT), reg.min_trim_voxels, params).any()
     assert not lost_bodies(templates, surfaces, registered, reg.min_trim_voxels,
                            TrackingParameters(lost_above=1.0)).any()
     tracked = track_fast_bodies(templates, surfaces, registered, np.array([-1, 0]), np.array([PIVOT, PIVOT]), reg,
@@ -221,7 +211,7 @@ def test_a_paddle_lost_by_the_search_is_found_again_at_a_pose_it_held_before():
     frames = len(angles)
     templates, surfaces = pivot_scene_surfaces([_scene(a) for a in angles], PIVOT[0])
     truth = np.array([_rot_z(a) for a in angles])
-    lagging = _about_pivot(np.concatenate([np.eye(3)[None], truth[:-1]]))  # registration one frame behind
+    lagging = pivot_scene_motion(np.concatenate([np.eye(3)[None], truth[:-1]]), PIVOT)  # registration one frame behind
     args = (templates, surfaces, lagging, np.array([-1, 0]), np.array([PIVOT, PIVOT]), RegistrationParameters())
     fast = np.array([False, True])
     tracked = track_fast_bodies(*args, TrackingParameters(), fast=fast)
