@@ -403,8 +403,11 @@ class DaskEngine:
         from distributed import KilledWorker
 
         # Each object as one piece (`scatter` would send a list or a dict
-        # element by element, and give back a list or dict of futures).
-        futures = {k: self.client.scatter([v], broadcast=True)[0] for k, v in shared.items()}
+        # element by element, and give back a list or dict of futures), under
+        # a key of its own: by content, the same object scattered again by the
+        # next stage would get the key the scheduler is still releasing from
+        # this one, and its tasks would lose it.
+        futures = {k: self.client.scatter([v], broadcast=True, hash=False)[0] for k, v in shared.items()}
         window = 4 * max(1, len(self.client.scheduler_info().get("workers", {})))
         try:
             yield from _in_order(partial(self.client.submit, fn, pure=False, **futures), items, window)
