@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mcubed.labelling import ReferenceLabels, explained
+from mcubed.labelling import ReferenceLabels, claims, explained
 
 
 def _two_blocks() -> tuple[np.ndarray, np.ndarray]:
@@ -57,3 +57,8 @@ def test_explained_looks_up_only_the_points_near_a_body_with_the_same_answers():
             every = ref.depth(b, (points - translations[b]) @ rotations[b]) >= -2.0
             assert every.any()
             assert np.array_equal(explained(points, ref, rotations, translations, [b], 2.0), every)
+        # Body by body, the same answers in the order asked.
+        rows = claims(points, ref, rotations, translations, [1, 0], 2.0)
+        assert rows.shape == (2, len(points))
+        assert np.array_equal(rows[0], explained(points, ref, rotations, translations, [1], 2.0))
+        assert np.array_equal(rows[1], explained(points, ref, rotations, translations, [0], 2.0))

@@ -8,6 +8,7 @@ from analytic import axis_angle
 
 from mcubed.bodies import BodyMotion
 from mcubed.labelling import ReferenceLabels
+from mcubed.parallel import Processes, Threads
 from mcubed.registration import FrameSurfaces, Templates
 from mcubed.reliability import pose_reliability, reliable_frames
 from mcubed.skeleton import build_skeleton
@@ -69,6 +70,12 @@ def test_a_pose_lost_on_another_body_s_surface_is_not_reliable():
     w_true = pose_reliability(templates, surfaces, reference, truth, radius=1.0, tolerance=1.5)
     w_lost = pose_reliability(templates, surfaces, reference, lost, radius=1.0, tolerance=1.5)
     assert w_true.shape == (6, 3)
+    # Frame by frame in this thread or on forked processes: the same shares.
+    assert np.array_equal(w_true, pose_reliability(templates, surfaces, reference, truth, radius=1.0,
+                                                   tolerance=1.5, engine=Threads(1)))
+    if Processes.available():
+        assert np.array_equal(w_true, pose_reliability(templates, surfaces, reference, truth, radius=1.0,
+                                                       tolerance=1.5, engine=Processes(2)))
     assert np.all(w_true[:, 1] > 0.6)
     assert np.all(w_lost[3:5, 1] < 0.15)
     assert np.allclose(w_lost[[0, 1, 2, 5], 1], w_true[[0, 1, 2, 5], 1])

@@ -232,13 +232,20 @@ def explained(points: np.ndarray, ref: ReferenceLabels, rotations: np.ndarray, t
     -------
     ndarray [N] bool
     """
+    return claims(points, ref, rotations, translations, list(bodies), radius).any(axis=0)
+
+
+def claims(points: np.ndarray, ref: ReferenceLabels, rotations: np.ndarray, translations: np.ndarray,
+           bodies, radius: float) -> np.ndarray:
+    """`explained` body by body: row k says which points body ``bodies[k]``
+    explains (ndarray [len(bodies), N] bool)."""
     x = np.asarray(points, dtype=float)
     cols = np.ascontiguousarray(x.T)
-    out = np.zeros(len(x), dtype=bool)
-    for b in bodies:
+    out = np.zeros((len(bodies), len(x)), dtype=bool)
+    for k, b in enumerate(bodies):
         r, tr = rotations[b], translations[b]
         sel = _in_field_box(cols, ref.fields[b], r, tr)
-        out[sel] |= ref.depth(b, (x[sel] - tr) @ r) >= -radius  # R^T (x - t)
+        out[k, sel] = ref.depth(b, (x[sel] - tr) @ r) >= -radius  # R^T (x - t)
     return out
 
 

@@ -667,7 +667,7 @@ def articulate(bodies: RegisteredBodies, samples: Samples, params: Parameters, e
         # Joints from the frames where both bodies' poses hold (`mcubed.reliability`):
         # a lost limb's poses otherwise put its joint wherever they were lost.
         reliability = pose_reliability(templates, surfaces, reference, motion, params.tracking.exclusive_radius,
-                                       reg.min_trim_voxels)
+                                       reg.min_trim_voxels, engine=engine)
         return build_skeleton(
             motion,
             [samples.points[t] for t in contact_frames],

@@ -24,12 +24,14 @@ from __future__ import annotations
 import numpy as np
 
 from .bodies import BodyMotion
-from .labelling import ReferenceLabels, explained
+from .labelling import ReferenceLabels, claims
+from .parallel import Threads, stage_task
 from .registration import FrameSurfaces, Templates
 
 
 def pose_reliability(templates: Templates, surfaces: FrameSurfaces, reference: ReferenceLabels,
-                     motion: BodyMotion, radius: float, tolerance: float) -> np.ndarray:
+                     motion: BodyMotion, radius: float, tolerance: float,
+                     engine=None) -> np.ndarray:
     """Share of each body's template that its pose puts on its own surface.
 
     Parameters
@@ -48,6 +50,9 @@ def pose_reliability(templates: Templates, surfaces: FrameSurfaces, reference: R
     tolerance : float
         Voxels: a template point farther than this from every surface voxel is
         off the surface.
+    engine : Threads or DaskEngine, optional
+        Runs the frames (default `mcubed.parallel.Threads`, which gives them to
+        forked processes).
 
     Returns
     -------
@@ -57,28 +62,33 @@ def pose_reliability(templates: Templates, surfaces: FrameSurfaces, reference: R
         by no other body (0 for frames without voxels and bodies without
         points).
     """
+    engine = engine or Threads()
+    frames = range(motion.n_frames)
+    surfaces.build_trees()  # in this process, which queries them again
+    return np.stack(list(engine.map(_frame_reliability, frames, gil_bound=True, templates=templates,
+                                    surfaces=surfaces, reference=reference, motion=motion, radius=radius,
+                                    tolerance=tolerance)))
+
+
+@stage_task("skeleton")
+def _frame_reliability(t: int, templates: Templates, surfaces: FrameSurfaces, reference: ReferenceLabels,
+                       motion: BodyMotion, radius: float, tolerance: float) -> np.ndarray:
+    """`pose_reliability` of frame ``t`` [B]."""
     n = templates.n_bodies
+    if not len(surfaces.points[t]):
+        return np.zeros(n)
     body, points = templates.body, templates.points
+    rot, trans = motion.rotations[t], motion.translations[t]
+    moved = np.einsum("pij,pj->pi", rot[body], points) + trans[body]
+    dist, near = surfaces.tree(t).query(moved)
+    # Only the surface voxels some template point landed nearest to matter.
+    hit, slot = np.unique(near, return_inverse=True)
+    pts = np.asarray(surfaces.points[t], dtype=float)[hit]
+    claimed = claims(pts, reference, rot, trans, range(n), radius)  # [B, H]
+    others = claimed.sum(axis=0)[slot] - claimed[body, slot]
+    own = (dist <= tolerance) & (others == 0)
     counts = np.bincount(body, minlength=n).astype(float)
-
-    def one(t: int) -> np.ndarray:
-        if not len(surfaces.points[t]):
-            return np.zeros(n)
-        rot, trans = motion.rotations[t], motion.translations[t]
-        moved = np.einsum("pij,pj->pi", rot[body], points) + trans[body]
-        dist, near = surfaces.tree(t).query(moved)
-        # Only the surface voxels some template point landed nearest to matter.
-        hit, slot = np.unique(near, return_inverse=True)
-        pts = np.asarray(surfaces.points[t], dtype=float)[hit]
-        # [B, H]: which bodies explain each of them.
-        claims = np.stack([explained(pts, reference, rot, trans, [b], radius) for b in range(n)])
-        others = claims.sum(axis=0)[slot] - claims[body, slot]
-        own = (dist <= tolerance) & (others == 0)
-        return np.bincount(body, weights=own, minlength=n) / np.maximum(counts, 1.0)
-
-    # In this thread: a frame is a few small NumPy calls and one k-d query, and
-    # two threads ran them more slowly than one (the GIL).
-    return np.stack([one(t) for t in range(motion.n_frames)])
+    return np.bincount(body, weights=own, minlength=n) / np.maximum(counts, 1.0)
 
 
 def reliable_frames(parent: np.ndarray, child: np.ndarray, share: float,
