@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
+import pytest
 from analytic import pivot_scene_motion, pivot_scene_surfaces, rotation_angle_deg
 
 from mcubed.bodies import BodyMotion
 from mcubed.labelling import ReferenceLabels
+from mcubed.parallel import Processes, Threads
+from mcubed.pipeline import Parameters, _track_fast
 from mcubed.registration import FrameSurfaces, RegistrationParameters, Templates
+from mcubed.skeleton import Skeleton
 from mcubed.tracking import (
     TargetTrees,
     TrackingParameters,
@@ -60,6 +66,46 @@ def test_a_paddle_swinging_faster_than_registration_follows_is_tracked():
     fit = tracking_fit(templates, surfaces, tracked, moving, RegistrationParameters(), params)
     assert fit < 0.05 < tracking_fit(templates, surfaces, lagging, moving, RegistrationParameters(), params)
     assert tracking_fit(templates, surfaces, tracked, np.zeros(2, bool), RegistrationParameters(), params) == 0.0
+
+
+
+@pytest.mark.skipif(not Processes.available(), reason="needs the fork start method")
+def test_the_free_tracking_run_beside_the_anchored_one_gives_the_serial_result():
+    # `pipeline._track_fast` runs the tracking without the joint anchor on
+    # another core while the anchored one runs; forced down its whole path
+    # (the refit, then a tracking from the moved joints), it must give what it
+    # gives serially.
+    angles = [0.0, 35.0, 70.0, 105.0, 70.0, 35.0, 0.0, -35.0]
+    templates, surfaces = pivot_scene_surfaces([_scene(a) for a in angles], PIVOT[0])
+    truth = np.array([_rot_z(a) for a in angles])
+    lagging = pivot_scene_motion(np.concatenate([np.eye(3)[None], truth[:-1]]), PIVOT)
+    skeleton = Skeleton(parents=np.array([-1, 0]), order=[0, 1], joints=np.array([PIVOT, PIVOT]),
+                        contact=np.zeros((2, 2), np.int64), joint_residuals=np.zeros(2))
+    reference = ReferenceLabels.from_points(np.rint(templates.points).astype(np.int64), templates.body, 2)
+    params = Parameters(tracking=TrackingParameters(refit_above=-1.0, joint_move=0.5))
+    solved = []
+
+    def skeleton_of(motion):
+        solved.append(motion)
+        return replace(skeleton, joints=skeleton.joints + [0.0, 2.0, 0.0])
+
+    fast = np.array([False, True])
+    serial = _track_fast(templates, surfaces, lagging, skeleton, skeleton_of, fast, reference, params, Threads(1))
+    assert len(solved) == 1 and solved[0] is not lagging  # the free tracking's joints were solved
+    beside = _track_fast(templates, surfaces, lagging, skeleton, skeleton_of, fast, reference, params,
+                         Processes(2))
+    assert np.array_equal(beside.rotations, serial.rotations)
+    assert np.array_equal(beside.translations, serial.translations)
+    assert np.array_equal(solved[1].rotations, solved[0].rotations)
+    assert rotation_angle_deg(serial.rotations[3, 1] @ truth[3].T) < 3.0
+    # Without the refit the anchored tracking is kept, the free one never used.
+    solved.clear()
+    plain = replace(params, tracking=TrackingParameters())
+    kept = _track_fast(templates, surfaces, lagging, skeleton, skeleton_of, fast, reference, plain, Processes(2))
+    assert not solved
+    anchored = track_fast_bodies(templates, surfaces, lagging, skeleton.parents, skeleton.joints,
+                                 RegistrationParameters(), TrackingParameters(), fast=fast, reference_labels=reference)
+    assert np.array_equal(kept.rotations, anchored.rotations)
 
 
 def test_slow_bodies_are_left_alone():

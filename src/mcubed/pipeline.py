@@ -687,7 +687,8 @@ def articulate(bodies: RegisteredBodies, samples: Samples, params: Parameters, e
     # and remembered poses: a slow body is found again from its previous pose.
     fast = fast_bodies(templates, motion, params.tracking)
     to_track = fast | lost_bodies(templates, surfaces, motion, reg.min_trim_voxels, params.tracking)
-    tracked = _track_fast(templates, surfaces, motion, skeleton, skeleton_of, to_track, reference, params, fast)
+    tracked = _track_fast(templates, surfaces, motion, skeleton, skeleton_of, to_track, reference, params, engine,
+                          fast)
     if tracked is not motion:
         motion = tracked
         skeleton = skeleton_of(motion)
@@ -724,7 +725,7 @@ def articulate(bodies: RegisteredBodies, samples: Samples, params: Parameters, e
 
 def _track_fast(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotion, skeleton: Skeleton,
                 skeleton_of: Callable[[BodyMotion], Skeleton], fast: np.ndarray, reference: ReferenceLabels,
-                params: Parameters, searched: np.ndarray | None = None) -> BodyMotion:
+                params: Parameters, engine: Engine, searched: np.ndarray | None = None) -> BodyMotion:
     """The bodies ``fast`` (fast or lost) tracked down the skeleton
     (`mcubed.tracking`; ``searched``: those also searched for from turned and
     remembered poses); the same ``motion`` when there are none.
@@ -734,22 +735,30 @@ def _track_fast(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotio
     tracking from those joints is kept if it fits better.
     """
     reg, tracking = params.registration, params.tracking
+    if not tracking.enabled or not (fast & (skeleton.parents >= 0)).any():
+        return motion
     # Every tracking and score below starts from the same slow bodies' poses:
-    # each frame's target is built once.
+    # each frame's target is built once (per process).
     targets = TargetTrees()
-    tracked = track_fast_bodies(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg, tracking,
-                                fast=fast, searched=searched, reference_labels=reference, targets=targets)
-    if tracked is motion or not tracking.free_joints:
-        return tracked
-    moving = fast & (skeleton.parents >= 0)
-    fit = tracking_fit(templates, surfaces, tracked, moving, reg, tracking, reference, targets)
-    if fit <= tracking.refit_above:
-        return tracked
-    # Those joints were solved from registered poses that the fast bodies' fits
-    # had lost, and a tracking anchored at them keeps them where they are.
-    free = track_fast_bodies(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg,
-                             replace(tracking, anchor_weight=0.0), fast=fast, searched=searched,
-                             reference_labels=reference, targets=targets)
+    # The tracking without the anchor does not depend on the anchored one: it
+    # runs beside it on another core, and is stopped if it is not needed.
+    variants = [tracking, replace(tracking, anchor_weight=0.0)] if tracking.free_joints else [tracking]
+    runs = engine.map(_tracking_task, variants, gil_bound=True, batch=1, templates=templates, surfaces=surfaces,
+                      motion=motion, parents=skeleton.parents, joints=skeleton.joints, reg=reg, fast=fast,
+                      searched=searched, reference_labels=reference, targets=targets)
+    try:
+        tracked = next(runs)
+        if not tracking.free_joints:
+            return tracked
+        moving = fast & (skeleton.parents >= 0)
+        fit = tracking_fit(templates, surfaces, tracked, moving, reg, tracking, reference, targets)
+        if fit <= tracking.refit_above:
+            return tracked
+        # Those joints were solved from registered poses that the fast bodies'
+        # fits had lost, and a tracking anchored at them keeps them where they are.
+        free = next(runs)
+    finally:
+        runs.close()
     retry = skeleton_of(free)
     moved = np.linalg.norm(retry.joints - skeleton.joints, axis=1)[moving]
     if not np.array_equal(retry.parents, skeleton.parents) or moved.max() <= tracking.joint_move:
@@ -758,6 +767,16 @@ def _track_fast(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotio
                               fast=fast, searched=searched, reference_labels=reference, targets=targets)
     better = tracking_fit(templates, surfaces, again, moving, reg, tracking, reference, targets) < fit
     return again if better else tracked
+
+
+@stage_task("skeleton")
+def _tracking_task(tracking: TrackingParameters, templates: Templates, surfaces: FrameSurfaces,
+                   motion: BodyMotion, parents: np.ndarray, joints: np.ndarray, reg: RegistrationParameters,
+                   fast: np.ndarray, searched: np.ndarray | None, reference_labels: ReferenceLabels,
+                   targets: TargetTrees) -> BodyMotion:
+    """`track_fast_bodies` with these ``tracking`` parameters (a task of `_track_fast`)."""
+    return track_fast_bodies(templates, surfaces, motion, parents, joints, reg, tracking, fast=fast,
+                             searched=searched, reference_labels=reference_labels, targets=targets)
 
 
 def run(
