@@ -13,6 +13,10 @@ and with ``--workers`` workers, serial and parallel runs alternating,
 * re-registration: the final ICP, after the bodies were corrected;
 * articulation: the bodies registered again with their joints held (only
   where the subject has bodies to re-register, e.g. the quadruped);
+* skeleton: the whole of step 4 on the registered bodies (`pipeline.
+  articulate`: joints, the pose reliability passes, the tracking of fast and
+  lost bodies, whose anchored and free trackings run side by side, and the
+  articulation above);
 * labelling: a body for every occupied voxel of every frame.
 
 The engines (``--engine``): ``threads``, the default, which hands the stages
@@ -157,7 +161,7 @@ def main(argv=None) -> int:
 
     occ, grid, _ = render_sequence(SUBJECTS[args.subject](n_frames=args.frames), resolution=args.resolution)
     volumes = VolumeSequence.from_array(occ, grid, source=args.subject)
-    captured = run_capturing(volumes, ("register_sequence", "register_articulated", "label_voxels"))
+    captured = run_capturing(volumes, ("register_sequence", "register_articulated", "articulate", "label_voxels"))
     real = {name: getattr(pipeline, name) for name in captured}
     working = pipeline.working_volumes(volumes, pipeline.Parameters().max_extent)
 
@@ -178,6 +182,8 @@ def main(argv=None) -> int:
     if art_args is not None and out is not art_args[2]:
         stages["articulation"] = lambda e: real["register_articulated"](
             *art_args, **{**art_kwargs, "engine": e}).rotations
+    skel_args = captured["articulate"][0][0]
+    stages["skeleton"] = lambda e: real["articulate"](*skel_args[:3], e, False)[1].rotations
     stages["labelling"] = lambda e: real["label_voxels"](*lab_args[:4], e)[0]
     print(f"{args.subject} at {args.resolution}³, {args.frames} frames; ms per frame, 1 worker against "
           f"{args.workers} ({', '.join(names)}), runs alternated; medians of {args.repeat}")
