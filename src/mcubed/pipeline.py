@@ -735,7 +735,8 @@ def _track_fast(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotio
     tracking from those joints is kept if it fits better.
     """
     reg, tracking = params.registration, params.tracking
-    if not tracking.enabled or not (fast & (skeleton.parents >= 0)).any():
+    moving = fast & (skeleton.parents >= 0)  # a root is never tracked
+    if not tracking.enabled or not moving.any():
         return motion
     # Every tracking and score below starts from the same slow bodies' poses:
     # each frame's target is built once (per process).
@@ -750,7 +751,6 @@ def _track_fast(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotio
         tracked = next(runs)
         if not tracking.free_joints:
             return tracked
-        moving = fast & (skeleton.parents >= 0)
         fit = tracking_fit(templates, surfaces, tracked, moving, reg, tracking, reference, targets)
         if fit <= tracking.refit_above:
             return tracked
