@@ -104,7 +104,7 @@ def test_the_free_tracking_run_beside_the_anchored_one_gives_the_serial_result()
     kept = _track_fast(templates, surfaces, lagging, skeleton, skeleton_of, fast, reference, plain, Processes(2))
     assert not solved
     anchored = track_fast_bodies(templates, surfaces, lagging, skeleton.parents, skeleton.joints,
-                                 RegistrationParameters(), TrackingParameters(), fast=fast, reference_labels=reference)
+                                 RegistrationParameters(), TrackingParameters(), tracked=fast, reference_labels=reference)
     assert np.array_equal(kept.rotations, anchored.rotations)
 
 
@@ -142,7 +142,7 @@ def test_a_slow_body_whose_registration_was_lost_is_tracked():
     assert not lost_bodies(templates, surfaces, registered, reg.min_trim_voxels,
                            TrackingParameters(lost_above=1.0)).any()
     tracked = track_fast_bodies(templates, surfaces, registered, np.array([-1, 0]), np.array([PIVOT, PIVOT]), reg,
-                                params, fast=lost)
+                                params, tracked=lost)
     for t in range(1, frames):
         assert rotation_angle_deg(tracked.rotations[t, 1] @ truth[t].T) < 3.0, t
 
@@ -186,7 +186,7 @@ def test_a_fast_body_swinging_past_another_is_tracked_on_its_own_surface():
 
     def worst(params: TrackingParameters, ref: ReferenceLabels | None) -> float:
         tracked = track_fast_bodies(templates, surfaces, lagging, parents, joints, RegistrationParameters(), params,
-                                    fast=fast, reference_labels=ref)
+                                    tracked=fast, reference_labels=ref)
         return max(rotation_angle_deg(tracked.rotations[t, 1] @ truth[t].T) for t in range(1, frames))
 
     assert worst(TrackingParameters(), reference) < 3.0
@@ -198,12 +198,12 @@ def test_a_fast_body_swinging_past_another_is_tracked_on_its_own_surface():
     params, radius, slow = TrackingParameters(), TrackingParameters().exclusive_radius, np.array([0, 2])
     targets = TargetTrees()
     first = track_fast_bodies(templates, surfaces, lagging, parents, joints, RegistrationParameters(), params,
-                              fast=fast, reference_labels=reference, targets=targets)
+                              tracked=fast, reference_labels=reference, targets=targets)
     kept = targets.get(surfaces, 2, reference, lagging.rotations[2], lagging.translations[2], slow, radius)
     again = track_fast_bodies(templates, surfaces, lagging, parents, joints, RegistrationParameters(), params,
-                              fast=fast, reference_labels=reference, targets=targets)
+                              tracked=fast, reference_labels=reference, targets=targets)
     alone = track_fast_bodies(templates, surfaces, lagging, parents, joints, RegistrationParameters(), params,
-                              fast=fast, reference_labels=reference)
+                              tracked=fast, reference_labels=reference)
     assert np.array_equal(first.rotations, again.rotations) and np.array_equal(first.rotations, alone.rotations)
     assert targets.get(surfaces, 2, reference, lagging.rotations[2], lagging.translations[2], slow, radius) is kept
     moved = lagging.rotations[2].copy()
@@ -260,13 +260,13 @@ def test_a_paddle_lost_by_the_search_is_found_again_at_a_pose_it_held_before():
     lagging = pivot_scene_motion(np.concatenate([np.eye(3)[None], truth[:-1]]), PIVOT)  # registration one frame behind
     args = (templates, surfaces, lagging, np.array([-1, 0]), np.array([PIVOT, PIVOT]), RegistrationParameters())
     fast = np.array([False, True])
-    tracked = track_fast_bodies(*args, TrackingParameters(), fast=fast)
+    tracked = track_fast_bodies(*args, TrackingParameters(), tracked=fast)
     for t in range(1, frames):
         assert rotation_angle_deg(tracked.rotations[t, 1] @ truth[t].T) < 3.0, t
     # Without the remembered poses, the last frame is lost.
-    forgetful = track_fast_bodies(*args, TrackingParameters(memory_starts=0), fast=fast)
+    forgetful = track_fast_bodies(*args, TrackingParameters(memory_starts=0), tracked=fast)
     assert rotation_angle_deg(forgetful.rotations[-1, 1] @ truth[-1].T) > 30.0
     # Nor is it found when it is tracked but not searched for (a slow lost body).
-    unsearched = track_fast_bodies(*args, TrackingParameters(), fast=fast, searched=np.zeros(2, bool))
+    unsearched = track_fast_bodies(*args, TrackingParameters(), tracked=fast, searched=np.zeros(2, bool))
     assert rotation_angle_deg(unsearched.rotations[-1, 1] @ truth[-1].T) > 30.0
     assert rotation_angle_deg(unsearched.rotations[1, 1] @ truth[1].T) < 3.0  # tracked all the same

@@ -724,9 +724,9 @@ def articulate(bodies: RegisteredBodies, samples: Samples, params: Parameters, e
 
 
 def _track_fast(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotion, skeleton: Skeleton,
-                skeleton_of: Callable[[BodyMotion], Skeleton], fast: np.ndarray, reference: ReferenceLabels,
+                skeleton_of: Callable[[BodyMotion], Skeleton], tracked: np.ndarray, reference: ReferenceLabels,
                 params: Parameters, engine: Engine, searched: np.ndarray | None = None) -> BodyMotion:
-    """The bodies ``fast`` (fast or lost) tracked down the skeleton
+    """The bodies ``tracked`` (fast or lost) tracked down the skeleton
     (`mcubed.tracking`; ``searched``: those also searched for from turned and
     remembered poses); the same ``motion`` when there are none.
 
@@ -735,7 +735,7 @@ def _track_fast(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotio
     tracking from those joints is kept if it fits better.
     """
     reg, tracking = params.registration, params.tracking
-    moving = fast & (skeleton.parents >= 0)  # a root is never tracked
+    moving = tracked & (skeleton.parents >= 0)  # a root is never tracked
     if not tracking.enabled or not moving.any():
         return motion
     # Every tracking and score below starts from the same slow bodies' poses:
@@ -745,15 +745,15 @@ def _track_fast(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotio
     # runs beside it on another core, and is stopped if it is not needed.
     variants = [tracking, replace(tracking, anchor_weight=0.0)] if tracking.free_joints else [tracking]
     runs = engine.map(_tracking_task, variants, gil_bound=True, batch=1, templates=templates, surfaces=surfaces,
-                      motion=motion, parents=skeleton.parents, joints=skeleton.joints, reg=reg, fast=fast,
+                      motion=motion, parents=skeleton.parents, joints=skeleton.joints, reg=reg, tracked=tracked,
                       searched=searched, reference_labels=reference, targets=targets)
     try:
-        tracked = next(runs)
+        anchored = next(runs)
         if not tracking.free_joints:
-            return tracked
-        fit = tracking_fit(templates, surfaces, tracked, moving, reg, tracking, reference, targets)
+            return anchored
+        fit = tracking_fit(templates, surfaces, anchored, moving, reg, tracking, reference, targets)
         if fit <= tracking.refit_above:
-            return tracked
+            return anchored
         # Those joints were solved from registered poses that the fast bodies'
         # fits had lost, and a tracking anchored at them keeps them where they are.
         free = next(runs)
@@ -762,20 +762,20 @@ def _track_fast(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotio
     retry = skeleton_of(free)
     moved = np.linalg.norm(retry.joints - skeleton.joints, axis=1)[moving]
     if not np.array_equal(retry.parents, skeleton.parents) or moved.max() <= tracking.joint_move:
-        return tracked
+        return anchored
     again = track_fast_bodies(templates, surfaces, motion, retry.parents, retry.joints, reg, tracking,
-                              fast=fast, searched=searched, reference_labels=reference, targets=targets)
+                              tracked=tracked, searched=searched, reference_labels=reference, targets=targets)
     better = tracking_fit(templates, surfaces, again, moving, reg, tracking, reference, targets) < fit
-    return again if better else tracked
+    return again if better else anchored
 
 
 @stage_task("skeleton")
 def _tracking_task(tracking: TrackingParameters, templates: Templates, surfaces: FrameSurfaces,
                    motion: BodyMotion, parents: np.ndarray, joints: np.ndarray, reg: RegistrationParameters,
-                   fast: np.ndarray, searched: np.ndarray | None, reference_labels: ReferenceLabels,
+                   tracked: np.ndarray, searched: np.ndarray | None, reference_labels: ReferenceLabels,
                    targets: TargetTrees) -> BodyMotion:
     """`track_fast_bodies` with these ``tracking`` parameters (a task of `_track_fast`)."""
-    return track_fast_bodies(templates, surfaces, motion, parents, joints, reg, tracking, fast=fast,
+    return track_fast_bodies(templates, surfaces, motion, parents, joints, reg, tracking, tracked=tracked,
                              searched=searched, reference_labels=reference_labels, targets=targets)
 
 

@@ -249,10 +249,10 @@ class TargetTrees:
         return tree
 
 
-def tracking_fit(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotion, fast: np.ndarray,
+def tracking_fit(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotion, tracked: np.ndarray,
                  reg: RegistrationParameters, params: TrackingParameters,
                  reference_labels: ReferenceLabels | None = None, targets: TargetTrees | None = None) -> float:
-    """How well the fast bodies' poses fit: the fraction of their template points
+    """How well the tracked bodies' poses fit: the fraction of their template points
     off the surface they are tracked on, averaged over bodies and frames (the
     tracking's own score, `track_fast_bodies`).
 
@@ -261,7 +261,7 @@ def tracking_fit(templates: Templates, surfaces: FrameSurfaces, motion: BodyMoti
     templates : Templates
     surfaces : FrameSurfaces
     motion : BodyMotion
-    fast : ndarray [B] bool
+    tracked : ndarray [B] bool
         The bodies to score (the others are the slow ones, whose surface is
         taken out with ``reference_labels``).
     reg : RegistrationParameters
@@ -274,12 +274,12 @@ def tracking_fit(templates: Templates, surfaces: FrameSurfaces, motion: BodyMoti
     Returns
     -------
     float
-        0 when no body is fast or no frame has voxels.
+        0 when no body is tracked or no frame has voxels.
     """
-    ids = np.flatnonzero(fast)
+    ids = np.flatnonzero(tracked)
     if not ids.size:
         return 0.0
-    slow = np.flatnonzero(~fast)
+    slow = np.flatnonzero(~tracked)
     sub = templates.take(ids)
     targets = targets or TargetTrees()
     scores = [outlier_fraction(sub, targets.get(surfaces, t, reference_labels, motion.rotations[t],
@@ -292,11 +292,11 @@ def tracking_fit(templates: Templates, surfaces: FrameSurfaces, motion: BodyMoti
 def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotion,
                       parents: np.ndarray, joints: np.ndarray, reg: RegistrationParameters,
                       params: TrackingParameters, reference: int = 0,
-                      fast: np.ndarray | None = None,
+                      tracked: np.ndarray | None = None,
                       reference_labels: ReferenceLabels | None = None,
                       targets: TargetTrees | None = None,
                       searched: np.ndarray | None = None) -> BodyMotion:
-    """Poses of the fast bodies tracked down the skeleton (see the module notes).
+    """Poses of the fast (or lost) bodies tracked down the skeleton (see the module notes).
 
     Parameters
     ----------
@@ -309,8 +309,9 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
         Reference-frame joint by which each body hangs from its parent.
     reg : RegistrationParameters
     params : TrackingParameters
-    fast : ndarray [B] bool, optional
-        `fast_bodies` of these templates and poses, if the caller has it.
+    tracked : ndarray [B] bool, optional
+        The bodies to track (default `fast_bodies` of these templates and
+        poses); roots are never tracked.
     reference_labels : ReferenceLabels, optional
         The reference frame's labelled voxels; with them, the surface the other
         bodies explain is taken out of the fast bodies' target.
@@ -324,19 +325,19 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
     Returns
     -------
     BodyMotion
-        The same object when no body is fast.
+        The same object when no body is tracked.
     """
     if not params.enabled:
         return motion
-    if fast is None:
-        fast = fast_bodies(templates, motion, params)
-    fast = fast & (parents >= 0)
-    if not fast.any():
+    if tracked is None:
+        tracked = fast_bodies(templates, motion, params)
+    tracked = tracked & (parents >= 0)
+    if not tracked.any():
         return motion
-    searched = fast if searched is None else searched & fast
+    searched = tracked if searched is None else searched & tracked
     rot = motion.rotations.copy()
     trans = motion.translations.copy()
-    slow = np.flatnonzero(~fast)
+    slow = np.flatnonzero(~tracked)
     targets = targets or TargetTrees()
     turns = [rodrigues(np.radians(params.turn) * sign * np.eye(3)[axis])
              for axis in range(3) for sign in (1.0, -1.0)]
@@ -345,7 +346,7 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
     t_count = rot.shape[0]
     order = [t for t in range(reference + 1, t_count)] + [t for t in range(reference - 1, -1, -1)]
     # Poses relative to the parent at which each fast body fitted (module notes).
-    memory: dict[int, list[np.ndarray]] = {int(b): [] for b in np.flatnonzero(fast)}
+    memory: dict[int, list[np.ndarray]] = {int(b): [] for b in np.flatnonzero(tracked)}
     spacing = 1.0 + 2.0 * np.cos(np.radians(params.turn / 2))  # trace of a turn by half the search's turn
     for t in order:
         prev = t - 1 if t > reference else t + 1
@@ -354,7 +355,7 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
             continue
         tree = targets.get(surfaces, t, reference_labels, rot[t], trans[t], slow, params.exclusive_radius)
         for level in levels:
-            ids = level[fast[level]]
+            ids = level[tracked[level]]
             if not ids.size:
                 continue
             sub = templates.take(ids)
