@@ -86,6 +86,8 @@ def print_row(r: dict) -> None:
         f"{r['ms_per_frame']:.1f} ms/frame"
     )
     print(f"{'':16s}ms/frame by stage: {stages}")
+    print(f"{'':16s}body poses at the true joints: {_fmt(r['pose_error_voxels'])} vox, "
+          f"root {_fmt(r['root_pose_error_voxels'])} vox")
     if r["missed"]:
         print(f"{'':16s}missed: {', '.join(r['missed'])}")
 
@@ -99,9 +101,11 @@ def print_summary(rows: list[dict]) -> None:
     key_true = sum(r["key_true"] for r in rows)
     errors = [r["mean_error_voxels"] for r in rows if r["mean_error_voxels"] is not None]
     fs = [r["f_measure"] for r in rows if r["f_measure"] is not None]
+    poses = [r["pose_error_voxels"] for r in rows if r["pose_error_voxels"] is not None]
     print(f"{r0['subject']:10s} {r0['resolution']:4d}³  over seeds {','.join(str(r['seed']) for r in rows)}: "
           f"joints {found}/{true}  key {key}/{key_true}  mean error {_fmt(np.mean(errors) if errors else None)} vox  "
           f"mean F {_fmt(np.mean(fs) if fs else None, '.3f')}  "
+          f"body poses {_fmt(np.mean(poses) if poses else None)} vox  "
           f"{np.median([r['ms_per_frame'] for r in rows]):.1f} ms/frame (median)")
 
 

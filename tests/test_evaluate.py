@@ -120,6 +120,40 @@ def test_shifted_joints_give_their_shift():
     assert evaluate(res, gt, found_radius_voxels=6.5).n_found == 5
 
 
+def test_body_poses_are_scored_at_the_true_joints_they_hold():
+    gt = make_gt(voxel_size=0.02)
+    assert evaluate(gt, gt).pose_error_voxels == pytest.approx(0, abs=1e-9)
+    res = as_result(gt)
+    # The root turned by 10° about the vertical through the pelvis joint in
+    # every frame after the first: the pelvis stays, its children (the spine
+    # and the hip) move by their distances from that axis.
+    turn = np.eye(4)
+    turn[:3, :3] = Rotation.from_rotvec([0.0, 0.0, np.radians(10.0)]).as_matrix()
+    pivot = np.eye(4)
+    pivot[:3, 3] = REST[0]
+    shift = pivot @ turn @ np.linalg.inv(pivot)
+    tr = res["body_transforms"].copy()
+    tr[1:, 0] = tr[1:, 0] @ np.linalg.inv(tr[0, 0]) @ shift @ tr[0, 0]
+    res["body_transforms"] = tr
+    ev = evaluate(res, gt)
+    # RMS over the pelvis, spine and hip (2 sin 5° times the distance from the
+    # axis each), in 2 cm voxels.
+    held = gt.joint_positions[0][[0, 1, 3]]
+    moved = 2 * np.sin(np.radians(5.0)) * np.linalg.norm(held[:, :2] - REST[0, :2], axis=1)
+    assert ev.root_pose_error_voxels == pytest.approx(np.sqrt(np.mean(moved**2)) / 0.02)
+    assert ev.pose_error_voxels == pytest.approx(ev.root_pose_error_voxels / 6)
+    assert "Body poses" in format_evaluation(ev)
+    # Without body transforms, no figure.
+    del res["body_transforms"]
+    assert evaluate(res, gt).pose_error_voxels is None
+    res["body_transforms"] = tr[:, :, :3]
+    with pytest.raises(InputError, match="body_transforms"):
+        evaluate(res, gt)
+    res["body_transforms"] = np.zeros_like(tr)
+    with pytest.raises(InputError, match="not invertible"):
+        evaluate(res, gt)
+
+
 def test_missing_joint_is_reported():
     gt = make_gt()
     res = as_result(gt)

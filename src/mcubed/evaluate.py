@@ -134,6 +134,9 @@ class Evaluation:
     accel_pred: float | None = None
     accel_gt: float | None = None
     accel_ratio: float | None = None
+    # body poses, measured at the true joints each body carries (`_pose_errors`)
+    pose_error_voxels: float | None = None
+    root_pose_error_voxels: float | None = None
 
 
 # --------------------------------------------------------------------------- loading
@@ -149,13 +152,14 @@ class _Result:
     voxel_labels: np.ndarray | None
     voxel_label_offsets: np.ndarray | None
     grid: tuple[np.ndarray, float, tuple[int, int, int]] | None = None  # origin, voxel size, shape
+    body_transforms: np.ndarray | None = None  # [T, B, 4, 4], world
 
 
 def _load_result(result) -> _Result:
     if isinstance(result, GroundTruth):
         data = {k: getattr(result, k) for k in (
             "joint_names", "joint_parents", "joint_positions", "body_names",
-            "voxel_labels", "voxel_label_offsets")}
+            "voxel_labels", "voxel_label_offsets", "body_transforms")}
         source = "result"
     elif isinstance(result, dict):
         data, source = result, "result"
@@ -205,7 +209,16 @@ def _load_result(result) -> _Result:
         if not (np.all(np.isfinite(origin)) and np.isfinite(size) and size > 0 and min(shape) > 0):
             raise InputError(source, "origin, voxel_size or grid_shape is not a valid grid")
         grid = (origin, size, shape)
-    return _Result(source, names, parents, pos, body_names, labels, offsets, grid)
+    transforms = None
+    if "body_transforms" in data:
+        try:
+            transforms = np.asarray(data["body_transforms"], dtype=float)
+        except (TypeError, ValueError):
+            raise InputError(source, "body_transforms has the wrong type") from None
+        if transforms.ndim != 4 or transforms.shape[0] != pos.shape[0] or transforms.shape[2:] != (4, 4):
+            raise InputError(source, f"body_transforms must be [{pos.shape[0]}, B, 4, 4], "
+                                     f"got {list(transforms.shape)}")
+    return _Result(source, names, parents, pos, body_names, labels, offsets, grid, transforms)
 
 
 def _same_grid(res: _Result, gt: GroundTruth) -> bool:
@@ -487,6 +500,7 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0) -> Evaluati
     members = [[gt.body_names[b] for b in np.flatnonzero(groups == g)] for g in range(n_true)]
     merged = [m for m in members if len(m) > 1]
     purity = coverage = f = unassigned = None
+    pose_err = root_pose_err = None
     n_vox = 0
     bodies: list[BodyComposition] = []
     n_pred_bodies = len(res.body_names) if res.body_names is not None else None
@@ -521,6 +535,7 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0) -> Evaluati
             n_pred_bodies = n_clusters
         if table is not None:
             bodies = _compositions(table, row_ids, res.body_names, ["+".join(m) for m in members])
+        pose_err, root_pose_err = _pose_errors(res, gt)
 
     cv_med, cv_max = _bone_cv(res.joint_positions, res.joint_parents, voxel)
     gcv_med, gcv_max = _bone_cv(gt_pos, np.asarray(gt.joint_parents), voxel)
@@ -562,7 +577,58 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0) -> Evaluati
         accel_pred=accel_pred,
         accel_gt=accel_gt,
         accel_ratio=accel_ratio,
+        pose_error_voxels=pose_err,
+        root_pose_error_voxels=root_pose_err,
     )
+
+
+def _pose_errors(res: _Result, gt: GroundTruth) -> tuple[float | None, float | None]:
+    """How far each recovered body's motion carries the true joints it holds
+    from where the truth carries them: (mean over bodies, the root body), in
+    voxels.
+
+    A body is the true body that most of its reference-frame voxels belong to.
+    The points are that true body's own joint and its children's, which are
+    rigid in it: what a pose gets wrong about them moves the skeleton. A turn
+    of a limb about its own axis, which its voxels do not show, moves neither
+    (both lie on the axis); a turn of a torso about its axis moves every limb
+    that hangs from it. Per body: the RMS over its points, the median over
+    frames; None where the result has no body transforms or the truth's joints
+    are not one per body.
+    """
+    if res.body_transforms is None or res.voxel_labels is None or gt.body_transforms is None:
+        return None, None
+    n_gt = len(gt.body_names)
+    if len(gt.joint_names) != n_gt or np.asarray(gt.body_transforms).shape[1] != n_gt:
+        return None, None
+    pred = res.voxel_labels[res.voxel_label_offsets[0]:res.voxel_label_offsets[1]].astype(np.int64)
+    true = gt.frame_labels(0).astype(np.int64)
+    n_pred = res.body_transforms.shape[1]
+    ok = (pred >= 0) & (pred < n_pred) & (true >= 0) & (true < n_gt)
+    if not ok.any():
+        return None, None
+    counts = np.zeros((n_pred, n_gt), np.int64)
+    np.add.at(counts, (pred[ok], true[ok]), 1)
+    parents = np.asarray(gt.joint_parents)
+    joints0 = np.asarray(gt.joint_positions[0], dtype=float)
+    gt_rel = np.asarray(gt.body_transforms, dtype=float) @ np.linalg.inv(np.asarray(gt.body_transforms[0], float))
+    try:
+        with np.errstate(invalid="ignore"):
+            pr_rel = res.body_transforms @ np.linalg.inv(res.body_transforms[0])
+    except np.linalg.LinAlgError:
+        raise InputError(res.source, "body_transforms of the first frame are not invertible") from None
+    errors = np.full(n_pred, np.nan)
+    for b in np.flatnonzero(counts.sum(axis=1) > 0):
+        g = int(counts[b].argmax())
+        x = joints0[np.concatenate([[g], np.flatnonzero(parents == g)])]  # [K, 3], world
+        xh = np.concatenate([x, np.ones((len(x), 1))], axis=1)
+        d = (xh @ pr_rel[:, b].transpose(0, 2, 1))[..., :3] - (xh @ gt_rel[:, g].transpose(0, 2, 1))[..., :3]
+        per_frame = np.sqrt(np.mean(np.sum(d**2, axis=-1), axis=-1)) / float(gt.voxel_size)
+        if np.isfinite(per_frame).any():
+            errors[b] = float(np.nanmedian(per_frame))
+    roots = np.flatnonzero(res.joint_parents < 0)
+    root = float(errors[roots[0]]) if roots.size and roots[0] < n_pred and np.isfinite(errors[roots[0]]) else None
+    return _mean_or_none(errors[np.isfinite(errors)]), root
 
 
 # --------------------------------------------------------------------------- reporting
@@ -584,6 +650,8 @@ def headline_figures(ev: Evaluation) -> dict:
         "coverage": ev.coverage,
         "f_measure": ev.f_measure,
         "bone_cv_median_pct": ev.bone_cv_median_pct,
+        "pose_error_voxels": ev.pose_error_voxels,
+        "root_pose_error_voxels": ev.root_pose_error_voxels,
     }
 
 
@@ -669,6 +737,9 @@ def format_evaluation(ev: Evaluation) -> str:
         "",
         "Joint acceleration (found joints, world units / frame²)",
         f"  result {_f(ev.accel_pred, '.4g')}, ground truth {_f(ev.accel_gt, '.4g')}, ratio {_f(ev.accel_ratio, '.2f')}",
+        "",
+        "Body poses (the true joints each body holds, carried by its motion; median over frames, voxels)",
+        f"  mean over bodies {_f(ev.pose_error_voxels, '.2f')}, root {_f(ev.root_pose_error_voxels, '.2f')}",
     ]
     return "\n".join(lines)
 
