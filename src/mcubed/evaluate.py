@@ -596,10 +596,11 @@ def _pose_errors(res: _Result, gt: GroundTruth) -> tuple[float | None, float | N
     frames; None where the result has no body transforms or the truth's joints
     are not one per body.
     """
-    if res.body_transforms is None or res.voxel_labels is None or gt.body_transforms is None:
+    if res.body_transforms is None or res.voxel_labels is None:
         return None, None
     n_gt = len(gt.body_names)
-    if len(gt.joint_names) != n_gt or np.asarray(gt.body_transforms).shape[1] != n_gt:
+    gt_tf = np.asarray(gt.body_transforms, dtype=float)
+    if len(gt.joint_names) != n_gt or gt_tf.shape[1] != n_gt:
         return None, None
     pred = res.voxel_labels[res.voxel_label_offsets[0]:res.voxel_label_offsets[1]].astype(np.int64)
     true = gt.frame_labels(0).astype(np.int64)
@@ -611,7 +612,7 @@ def _pose_errors(res: _Result, gt: GroundTruth) -> tuple[float | None, float | N
     np.add.at(counts, (pred[ok], true[ok]), 1)
     parents = np.asarray(gt.joint_parents)
     joints0 = np.asarray(gt.joint_positions[0], dtype=float)
-    gt_rel = np.asarray(gt.body_transforms, dtype=float) @ np.linalg.inv(np.asarray(gt.body_transforms[0], float))
+    gt_rel = gt_tf @ np.linalg.inv(gt_tf[0])
     try:
         with np.errstate(invalid="ignore"):
             pr_rel = res.body_transforms @ np.linalg.inv(res.body_transforms[0])
