@@ -10,8 +10,10 @@ Printed: how well the silhouettes agree with the renderer's exact masks (IoU
 per view, five frames), the time per frame of rendering, silhouettes + carving
 and the pipeline, and, as `mcubed evaluate` computes them against the studio's
 ground truth, the key joints (shoulders, elbows, hips, knees) found and their
-mean error, all joints, the bone lengths' variation and the joints'
-acceleration over the truth's.
+mean error, all joints, the bone lengths' variation, the joints'
+acceleration over the truth's, the segmentation's F and the body poses' error
+at the true joints (voxels), the truth's labels carried onto the hull's voxels
+(its phantom volume unscored; `mcubed.evaluate.carried_labels`).
 
 Subjects: the CMU 131_01 walk from ``../shared/data`` (default when present;
 every ``--every``-th frame of the 120 fps take) or a built-in subject.
@@ -143,8 +145,9 @@ def robustness(studio, studio_dir: Path, voxel_size: float, seed: int) -> None:
           f"{'err':>7s} {'F':>6s} {'bodies':>6s}")
     for name, carver, masks_of in cases:
         occupancy = _carved(carver, masks_of)
-        result = run(VolumeSequence.from_array(occupancy, carver.grid, source=name), Parameters())
-        ev = evaluate(motion_arrays(result), studio_dir / "ground_truth.npz")
+        volumes = VolumeSequence.from_array(occupancy, carver.grid, source=name)
+        result = run(volumes, Parameters())
+        ev = evaluate(motion_arrays(result), studio_dir / "ground_truth.npz", volumes=volumes)
         print(f"  {name:21s} {occupancy.sum() / len(occupancy):7.0f} {ev.n_key_found:>4d}/{ev.n_key_joints:<4d} "
               f"{_f(ev.key_mean_error_world, '.4f'):>8s} {ev.n_found:>4d}/{ev.n_gt_joints:<4d} "
               f"{_f(ev.mean_error_world, '.4f'):>7s} {_f(ev.f_measure, '.3f'):>6s} {result.n_bodies:>6d}",
@@ -184,17 +187,18 @@ def run_studio(args, studio_arg: Path | None):
               f"{'×'.join(map(str, g.shape))} voxels of {g.voxel_size:g}: {carve_ms:.0f} ms/frame, "
               f"{summary['occupied_mean']:.0f} voxels per frame")
         print(f"  {'joints':13s} {'key found':>9s} {'key err':>8s} {'all found':>9s} {'err':>7s} "
-              f"{'bone CV med/max %':>17s} {'accel x':>7s} {'ms/frame':>8s}")
+              f"{'bone CV med/max %':>17s} {'accel x':>7s} {'F':>6s} {'poses':>5s} {'ms/frame':>8s}")
         default_ev = None
         for mode, params in {"default": Parameters(), "paper joints": replace(Parameters(), joints="paper")}.items():
             start = time.perf_counter()
             result = run(volumes, params)
             ms = 1000 * (time.perf_counter() - start) / summary["frames"]
-            ev = evaluate(motion_arrays(result), studio_dir / "ground_truth.npz")
+            ev = evaluate(motion_arrays(result), studio_dir / "ground_truth.npz", volumes=volumes)
             print(f"  {mode:13s} {ev.n_key_found:>4d}/{ev.n_key_joints:<4d} {_f(ev.key_mean_error_world, '.4f'):>8s} "
                   f"{ev.n_found:>4d}/{ev.n_gt_joints:<4d} {_f(ev.mean_error_world, '.4f'):>7s} "
                   f"{_f(ev.bone_cv_median_pct, '.2f'):>8s}/{_f(ev.bone_cv_max_pct, '.2f'):<8s} "
-                  f"{_f(ev.accel_ratio, '.2f'):>7s} {ms:8.0f}", flush=True)
+                  f"{_f(ev.accel_ratio, '.2f'):>7s} {_f(ev.f_measure, '.3f'):>6s} "
+                  f"{_f(ev.pose_error_voxels, '.2f'):>5s} {ms:8.0f}", flush=True)
             if mode == "default":
                 print(f"  {'':13s} key joints missed: {', '.join(ev.key_missed) or 'none'}; "
                       f"{result.n_bodies} bodies")
@@ -227,6 +231,7 @@ def main(argv=None) -> int:
         seeds = seeds[:1]
     found = total = 0
     errors = []  # every found key joint's error over the seeds (world units)
+    f_values, poses = [], []
     for seed in seeds:
         studio_arg = args.studio
         if studio_arg is not None and len(seeds) > 1:
@@ -236,9 +241,13 @@ def main(argv=None) -> int:
             found += ev.n_key_found
             total += ev.n_key_joints
             errors += [j.error_voxels * ev.voxel_size for j in ev.joints if j.key and j.found]
+            f_values += [ev.f_measure] if ev.f_measure is not None else []
+            poses += [ev.pose_error_voxels] if ev.pose_error_voxels is not None else []
     if len(seeds) > 1:
         print(f"seeds {','.join(map(str, seeds))}: key joints {found}/{total}, mean key error "
-              f"{_f(float(np.mean(errors)) if errors else None, '.4f')} over the found ones (default joints)")
+              f"{_f(float(np.mean(errors)) if errors else None, '.4f')} over the found ones, mean F "
+              f"{_f(float(np.mean(f_values)) if f_values else None, '.3f')}, body poses "
+              f"{_f(float(np.mean(poses)) if poses else None, '.2f')} voxels (default joints)")
     return 0
 
 

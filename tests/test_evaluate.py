@@ -446,3 +446,97 @@ def test_a_result_on_another_grid_compares_joints_not_labels():
     res.update(origin=np.asarray(gt.origin), grid_shape=np.asarray(gt.grid_shape))
     with pytest.raises(InputError, match="voxels"):
         evaluate(res, gt)
+
+
+def _hull_case(n_frames: int = 3):
+    """A truth whose labels follow a solid box (two bodies along x) on its grid,
+    and a result on another grid, a third of a voxel off and one voxel larger
+    each way, whose input is the box plus a phantom slab on top (a visual hull
+    adds volume)."""
+    from mcubed.volumes import VolumeSequence, make_grid
+
+    gt = make_gt(n_frames=n_frames)
+    size = float(gt.voxel_size)
+    solid = np.zeros((n_frames, 8, 6, 6), bool)
+    solid[:, 1:7, 1:5, 1:5] = True
+    box_labels = np.where(np.argwhere(solid[0])[:, 0] < 4, 0, 3).astype(np.int32)
+    gt.voxel_labels = np.tile(box_labels, n_frames)
+    gt.voxel_label_offsets = np.arange(n_frames + 1, dtype=np.int64) * box_labels.size
+    gt.grid_shape = (8, 6, 6)
+    truth = VolumeSequence.from_array(solid, make_grid((8, 6, 6), (0.0, 0.0, 0.0), size), source="solid")
+    # Result voxel i has its centre in truth cell i - 1.
+    hull = np.zeros((n_frames, 10, 8, 8), bool)
+    hull[:, 2:8, 2:6, 2:7] = True  # z = 6 is the phantom slab above the box
+    grid = make_grid((10, 8, 8), (-size + 0.3 * size,) * 3, size)
+    volumes = VolumeSequence.from_array(hull, grid, source="hull")
+    ijk = np.argwhere(hull[0])
+    phantom = ijk[:, 2] == 6
+    truth_of = np.where(phantom, -1, np.where(ijk[:, 0] - 1 < 4, 0, 3))
+    res = as_result(gt)
+    res.update(origin=np.asarray(grid.origin), voxel_size=np.float64(size), grid_shape=np.array(grid.shape),
+               voxel_labels=np.tile(np.where(phantom, 0, truth_of), n_frames).astype(np.int16),
+               voxel_label_offsets=np.arange(n_frames + 1, dtype=np.int64) * len(ijk))
+    return gt, truth, volumes, res, truth_of
+
+
+def test_a_result_on_another_grid_is_scored_on_the_truth_carried_onto_its_voxels():
+    from mcubed.evaluate import carried_labels
+
+    gt, truth, volumes, res, truth_of = _hull_case()
+    carried = carried_labels(res, gt, volumes, truth)
+    assert np.array_equal(carried, np.tile(truth_of, gt.n_frames))
+    ev = evaluate(res, gt, volumes=volumes, truth_volumes=truth)
+    # The phantom slab (a fifth of the hull) is given to a body but scored on
+    # neither side; every other voxel has its true body.
+    assert ev.purity == ev.coverage == ev.f_measure == pytest.approx(1.0)
+    assert ev.n_voxels == np.count_nonzero(truth_of >= 0) * gt.n_frames
+    assert "20.0 % lie outside the truth" in ev.segmentation_note
+    assert ev.pose_error_voxels == pytest.approx(0, abs=1e-9)
+    text = format_evaluation(ev)
+    assert "outside the truth" in text and "purity" in text
+    # Half of the first body's voxels given to the second: scored as such.
+    res["voxel_labels"] = np.where(np.tile(truth_of, gt.n_frames) == 0, 3, res["voxel_labels"]).astype(np.int16)
+    assert evaluate(res, gt, volumes=volumes, truth_volumes=truth).purity == pytest.approx(0.5)
+
+
+def test_carrying_the_truth_needs_the_volumes_both_sides_follow():
+    from mcubed.volumes import VolumeSequence
+
+    gt, truth, volumes, res, _ = _hull_case()
+    # Without the truth's own volumes the labels are not compared, and the note says why.
+    ev = evaluate(res, gt, volumes=volumes)
+    assert ev.f_measure is None and "truth's own volumes" in ev.segmentation_note
+    hull = np.stack([volumes.frame(t) for t in range(volumes.n_frames)])
+    hull[1, 2, 2, 2] = False
+    with pytest.raises(InputError, match="frame 1 has .* not the volumes it was computed from"):
+        evaluate(res, gt, volumes=VolumeSequence.from_array(hull, volumes.grid, source="hull"), truth_volumes=truth)
+    solid = np.stack([truth.frame(t) for t in range(truth.n_frames)])
+    solid[2, 0, 0, 0] = True
+    with pytest.raises(InputError, match="frame 2 has .* the ground truth labels"):
+        evaluate(res, gt, volumes=volumes, truth_volumes=VolumeSequence.from_array(solid, truth.grid, "solid"))
+    with pytest.raises(InputError, match="not on the result's grid"):
+        evaluate(res, gt, volumes=truth, truth_volumes=truth)
+
+
+def test_evaluate_command_carries_the_truth_of_a_folder_with_solid_volumes(tmp_path, capsys):
+    import json as json_module
+
+    from mcubed.cli import main
+    from mcubed.volumes import save_volumes
+
+    gt, truth, volumes, res, _ = _hull_case()
+    gt.save(tmp_path / "ground_truth.npz")
+    (tmp_path / "solid").mkdir()
+    for t in range(truth.n_frames):
+        np.save(tmp_path / "solid" / f"{t:06d}.npy", truth.frame(t))
+    (tmp_path / "solid" / "grid.json").write_text(json_module.dumps(truth.grid.metadata()))
+    save_volumes(tmp_path / "hull.npz", np.stack([volumes.frame(t) for t in range(volumes.n_frames)]),
+                 volumes.grid)
+    save_npz(tmp_path / "motion.npz", **res)
+    args = ["evaluate", str(tmp_path / "motion.npz"), str(tmp_path / "ground_truth.npz")]
+    assert main(args + ["--volumes", str(tmp_path / "hull.npz"), "--json"]) == 0
+    assert json_module.loads(capsys.readouterr().out)["f_measure"] == pytest.approx(1.0)
+    assert main(args) == 0
+    assert "not compared" in capsys.readouterr().out
+    assert main(args + ["--volumes", str(tmp_path / "ground_truth.npz")]) == 2
+    assert "ground_truth.npz" in capsys.readouterr().err

@@ -40,6 +40,7 @@ __all__ = [
     "JointMatch",
     "KEY_JOINT_WORDS",
     "MeshReconstruction",
+    "carried_labels",
     "evaluate",
     "evaluation_dict",
     "format_evaluation",
@@ -221,13 +222,102 @@ def _load_result(result) -> _Result:
     return _Result(source, names, parents, pos, body_names, labels, offsets, grid, transforms)
 
 
+def _same_cells(origin, size: float, shape, origin2, size2: float, shape2) -> bool:
+    """Whether two grids have the same voxels (to a millionth of a voxel)."""
+    return (tuple(int(n) for n in shape) == tuple(int(n) for n in shape2)
+            and np.allclose(origin, origin2, rtol=0, atol=1e-6 * size)
+            and abs(float(size) - float(size2)) <= 1e-9 * size)
+
+
 def _same_grid(res: _Result, gt: GroundTruth) -> bool:
     if res.grid is None:
         return True  # nothing to compare: the labels must then follow the truth's voxels
+    return _same_cells(*res.grid, gt.origin, float(gt.voxel_size), gt.grid_shape)
+
+
+def _input_volumes(path: Path, res: _Result):
+    """The volumes of the input at ``path``; a studio carved on the result's grid."""
+    from .inputs import input_kind, open_input
+
+    kind = input_kind(path)
+    if kind != "studio":
+        return open_input(path, kind=kind)
+    from .studio.hull_sequence import CarveOptions, studio_volumes
+    from .volumes import Grid
+
     origin, size, shape = res.grid
-    return (tuple(shape) == tuple(int(n) for n in gt.grid_shape)
-            and np.allclose(origin, gt.origin, rtol=0, atol=1e-6 * size)
-            and abs(size - float(gt.voxel_size)) <= 1e-9 * size)
+    return studio_volumes(path, CarveOptions(grid=Grid(tuple(shape), tuple(float(v) for v in origin), size)))
+
+
+def carried_labels(result, gt: GroundTruth, volumes, truth_volumes) -> np.ndarray:
+    """The truth's body labels carried onto the voxels of a result on another grid.
+
+    Each voxel the result labels (its input's occupied voxels, frame by frame
+    in `numpy.flatnonzero` order) takes the true body of the truth's voxel whose
+    cell holds its centre, or -1 where that voxel is empty: what a visual hull
+    adds to the subject (its phantom volume) belongs to no body. Memory stays at
+    one frame of each side.
+
+    Parameters
+    ----------
+    result : str or Path or dict
+        As for `evaluate`; it must carry its grid and voxel labels.
+    gt : GroundTruth
+    volumes : VolumeSequence
+        The volumes the result was computed from, on the result's grid.
+    truth_volumes : VolumeSequence
+        The truth's occupancy, on its grid, whose voxels its labels follow.
+
+    Returns
+    -------
+    ndarray [N] int64
+        Aligned with the result's ``voxel_labels``.
+
+    Raises
+    ------
+    InputError
+        If either side's volumes are not the ones its labels follow (grid, frame
+        count or occupied voxels per frame).
+    """
+    res = result if isinstance(result, _Result) else _load_result(result)
+    if res.grid is None or res.voxel_labels is None:
+        raise InputError(res.source, "has no grid or no voxel labels to carry the truth onto")
+    origin, size, shape = res.grid
+    n = gt.n_frames
+    if not _same_cells(origin, size, shape, volumes.grid.origin, volumes.grid.voxel_size, volumes.grid.shape):
+        raise InputError(volumes.source, "the volumes are not on the result's grid")
+    if not _same_cells(gt.origin, float(gt.voxel_size), gt.grid_shape, truth_volumes.grid.origin,
+                       truth_volumes.grid.voxel_size, truth_volumes.grid.shape):
+        raise InputError(truth_volumes.source, "the truth's volumes are not on the ground truth's grid")
+    for seq, what in ((volumes, "volumes"), (truth_volumes, "truth's volumes")):
+        if seq.n_frames != n:
+            raise InputError(seq.source, f"the {what} have {seq.n_frames} frames, the ground truth {n}")
+    offsets = res.voxel_label_offsets
+    if offsets.shape != (n + 1,) or offsets[-1] != res.voxel_labels.size:
+        raise InputError(res.source, "voxel_label_offsets do not have one entry per frame plus one")
+    step = np.asarray(origin, dtype=float) - np.asarray(gt.origin, dtype=float)
+    bound = np.asarray(gt.grid_shape, dtype=np.int64)
+    dense = np.full(tuple(int(k) for k in gt.grid_shape), -1, np.int64)
+    out = np.full(res.voxel_labels.size, -1, np.int64)
+    for t in range(n):
+        solid = truth_volumes.frame(t)
+        labels = gt.frame_labels(t)
+        if int(np.count_nonzero(solid)) != labels.size:
+            raise InputError(truth_volumes.source, f"frame {t} has {int(np.count_nonzero(solid))} occupied "
+                                                   f"voxels, the ground truth labels {labels.size}")
+        dense.fill(-1)
+        dense[solid] = labels
+        ijk = np.argwhere(volumes.frame(t))
+        if len(ijk) != offsets[t + 1] - offsets[t]:
+            raise InputError(volumes.source, f"frame {t} has {len(ijk)} occupied voxels, the result labels "
+                                             f"{int(offsets[t + 1] - offsets[t])}: not the volumes it was "
+                                             f"computed from")
+        cell = np.rint((step + size * ijk) / float(gt.voxel_size)).astype(np.int64)
+        inside = np.all((cell >= 0) & (cell < bound), axis=1)
+        got = np.full(len(ijk), -1, np.int64)
+        got[inside] = dense[tuple(cell[inside].T)]
+        out[offsets[t]:offsets[t + 1]] = got
+    return out
 
 
 # --------------------------------------------------------------------------- joints
@@ -430,7 +520,8 @@ def _mean_or_none(x) -> float | None:
     return float(np.mean(x)) if x.size else None
 
 
-def evaluate(result, ground_truth, found_radius_voxels: float = 5.0) -> Evaluation:
+def evaluate(result, ground_truth, found_radius_voxels: float = 5.0, volumes=None,
+             truth_volumes=None) -> Evaluation:
     """Score a result against the ground truth.
 
     Parameters
@@ -441,18 +532,37 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0) -> Evaluati
     found_radius_voxels : float
         A true joint is found when its paired prediction is on average within
         this many voxels (5 voxels ≈ 10 cm at the default 2 cm voxels).
+    volumes : VolumeSequence or str or Path, optional
+        The volumes the result was computed from, or the input they came from
+        (anything `mcubed.inputs.open_input` reads; a studio is carved again on
+        the result's grid). Only used when the result is on another grid than
+        the truth (a studio's visual hulls): the truth's labels are then carried
+        onto the result's voxels (`carried_labels`), so that its segmentation
+        and body poses are scored, not only its joints.
+    truth_volumes : VolumeSequence, optional
+        The truth's own occupancy, which its labels follow (a synthetic studio's
+        ``solid`` folder); by default the ``solid`` folder beside a ground-truth
+        file, when there is one.
 
     Raises
     ------
     InputError
         If a file cannot be read or the result does not cover the same frames and
-        voxels as the ground truth.
+        voxels as the ground truth (or as ``volumes``).
     """
     if isinstance(ground_truth, GroundTruth):
         gt, gt_source = ground_truth, "ground truth"
     else:
         gt, gt_source = GroundTruth.load(ground_truth), str(ground_truth)
+        if truth_volumes is None and volumes is not None:
+            solid = Path(ground_truth).parent / "solid"
+            if (solid / "grid.json").is_file():
+                from .volumes import open_volumes
+
+                truth_volumes = open_volumes(solid)
     res = _load_result(result)
+    if volumes is not None and not _same_grid(res, gt) and isinstance(volumes, (str, Path)):
+        volumes = _input_volumes(Path(volumes), res)
     t_res, t_gt = res.joint_positions.shape[0], gt.n_frames
     if t_res != t_gt:
         raise InputError(res.source, f"result has {t_res} frames, ground truth {t_gt}")
@@ -505,13 +615,25 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0) -> Evaluati
     bodies: list[BodyComposition] = []
     n_pred_bodies = len(res.body_names) if res.body_names is not None else None
     segmentation_note = None
+    true_labels = None  # the true body of every voxel the result labels
     if res.voxel_labels is not None and not _same_grid(res, gt):
         # A result on another grid (a studio's visual hull) labels other voxels:
-        # its joints compare, its labels do not.
+        # its joints compare; its labels only once the truth's are carried onto
+        # its voxels, which needs both sides' occupancy.
         origin, size, shape = res.grid
-        segmentation_note = (f"not compared: the result is on a {'×'.join(map(str, shape))} grid of "
-                             f"{size:g}, the ground truth on "
-                             f"{'×'.join(str(int(n)) for n in gt.grid_shape)} of {float(gt.voxel_size):g}")
+        if volumes is not None and truth_volumes is not None:
+            true_labels = carried_labels(res, gt, volumes, truth_volumes)
+            outside = float(np.mean(true_labels < 0)) if true_labels.size else 0.0
+            segmentation_note = (f"on the result's {'×'.join(map(str, shape))} grid, each voxel given the "
+                                 f"true body of the truth's voxel its centre lies in; {100 * outside:.1f} % "
+                                 f"lie outside the truth (phantom volume) and are not scored")
+        else:
+            missing = ("the volumes the result was computed from are needed" if volumes is None else
+                       "the truth's own volumes are needed (no solid/ folder beside it)")
+            segmentation_note = (f"not compared: the result is on a {'×'.join(map(str, shape))} grid of "
+                                 f"{size:g}, the ground truth on "
+                                 f"{'×'.join(str(int(n)) for n in gt.grid_shape)} of {float(gt.voxel_size):g};"
+                                 f" {missing} to carry its labels over")
     elif res.voxel_labels is not None:
         if res.voxel_labels.size != gt.voxel_labels.size:
             raise InputError(
@@ -525,7 +647,9 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0) -> Evaluati
             n_r = int(res.voxel_label_offsets[t + 1] - res.voxel_label_offsets[t])
             n_g = int(gt.voxel_label_offsets[t + 1] - gt.voxel_label_offsets[t])
             raise InputError(res.source, f"frame {t} has {n_r} labelled voxels, ground truth {n_g}")
-        true = np.asarray(gt.voxel_labels, dtype=np.int64)
+        true_labels = np.asarray(gt.voxel_labels, dtype=np.int64)
+    if true_labels is not None:
+        true = np.asarray(true_labels, dtype=np.int64)
         if true.size and true.max() >= groups.size:
             raise InputError(gt_source, f"voxel label {int(true.max())} but only {groups.size} bodies")
         true = np.where(true >= 0, groups[np.maximum(true, 0)] if groups.size else -1, -1)
@@ -535,7 +659,8 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0) -> Evaluati
             n_pred_bodies = n_clusters
         if table is not None:
             bodies = _compositions(table, row_ids, res.body_names, ["+".join(m) for m in members])
-        pose_err, root_pose_err = _pose_errors(res, gt)
+        first = slice(int(res.voxel_label_offsets[0]), int(res.voxel_label_offsets[1]))
+        pose_err, root_pose_err = _pose_errors(res, gt, np.asarray(true_labels[first], dtype=np.int64))
 
     cv_med, cv_max = _bone_cv(res.joint_positions, res.joint_parents, voxel)
     gcv_med, gcv_max = _bone_cv(gt_pos, np.asarray(gt.joint_parents), voxel)
@@ -582,7 +707,7 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0) -> Evaluati
     )
 
 
-def _pose_errors(res: _Result, gt: GroundTruth) -> tuple[float | None, float | None]:
+def _pose_errors(res: _Result, gt: GroundTruth, true: np.ndarray) -> tuple[float | None, float | None]:
     """How far each recovered body's motion carries the true joints it holds
     from where the truth carries them: (mean over bodies, the root body), in
     voxels.
@@ -594,7 +719,8 @@ def _pose_errors(res: _Result, gt: GroundTruth) -> tuple[float | None, float | N
     (both lie on the axis); a turn of a torso about its axis moves every limb
     that hangs from it. Per body: the RMS over its points, the median over
     frames; None where the result has no body transforms or the truth's joints
-    are not one per body.
+    are not one per body. ``true`` is the true body of each voxel the result
+    labels in the first frame.
     """
     if res.body_transforms is None or res.voxel_labels is None:
         return None, None
@@ -603,7 +729,6 @@ def _pose_errors(res: _Result, gt: GroundTruth) -> tuple[float | None, float | N
     if len(gt.joint_names) != n_gt or gt_tf.shape[1] != n_gt:
         return None, None
     pred = res.voxel_labels[res.voxel_label_offsets[0]:res.voxel_label_offsets[1]].astype(np.int64)
-    true = gt.frame_labels(0).astype(np.int64)
     n_pred = res.body_transforms.shape[1]
     ok = (pred >= 0) & (pred < n_pred) & (true >= 0) & (true < n_gt)
     if not ok.any():
@@ -712,7 +837,9 @@ def format_evaluation(ev: Evaluation) -> str:
                  + "; ".join("+".join(g) for g in ev.merged_bodies) + ")" if ev.merged_bodies else ""))
     lines += ["", "Segmentation (all occupied voxels of all frames)"]
     if ev.segmentation_note:
-        lines += [f"  {ev.segmentation_note}", bodies]
+        lines.append(f"  {ev.segmentation_note}")
+    if ev.purity is None:
+        lines.append(bodies)
     else:
         lines += [
             f"  purity        {_f(ev.purity, '.4f')}",

@@ -227,6 +227,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("result", metavar="OUT", help="result folder or its motion.npz")
     ev.add_argument("ground_truth", metavar="GROUND_TRUTH", help="ground_truth.npz")
+    ev.add_argument("--volumes", metavar="INPUT",
+                    help="the input the result was computed from (volumes, or a studio, carved again "
+                         "on the result's grid): for a result on another grid than the truth, such as "
+                         "a studio's visual hulls, the truth's labels are carried onto its voxels "
+                         "(from the solid/ folder beside GROUND_TRUTH) and its segmentation and body "
+                         "poses are scored too")
     ev.add_argument("--json", action="store_true", help="print the figures as JSON")
     ev.set_defaults(func=cmd_evaluate)
     _add_report_commands(sub, common)

@@ -34,16 +34,17 @@ _EVALUATE_EXAMPLES = """\
 examples:
   mcubed evaluate out/demo/human/result out/demo/human/ground_truth.npz
   mcubed evaluate result/motion.npz ground_truth.npz --json
+  mcubed evaluate out/ studio/ground_truth.npz --volumes studio/   # a studio's hulls
 
 OUT is a result folder (or its motion.npz); GROUND_TRUTH is a ground_truth.npz
-as written by 'mcubed demo' (the synthetic generators).
+as written by 'mcubed demo' or 'mcubed synth' (the synthetic generators).
 """
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from ..evaluate import evaluate, evaluation_dict, format_evaluation
 
-    ev = evaluate(args.result, args.ground_truth)
+    ev = evaluate(args.result, args.ground_truth, volumes=args.volumes)
     if args.json:
         _print_json(evaluation_dict(ev))
     else:
