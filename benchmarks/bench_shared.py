@@ -3,7 +3,7 @@
 * horse gallop mesh sequence (Sumner & Popović): voxelised solid, run with the
   defaults; prints the bodies, the skeleton tree and the bone lengths, and how
   well the recovered body motion moves the mesh's own vertices, beside the best
-  single rigid motion of the whole mesh (`mcubed.evaluate.mesh_reconstruction`).
+  single rigid motion of the whole mesh (`mcubed.mesh_scores.mesh_reconstruction`).
 * CMU 131_01 walk: a capsule body driven by the BVH, voxelised on a studio-like
   box grid of 2 cm voxels around the whole walk (``--cmu-voxel``), run with the
   defaults and scored against the BVH's own joints.
@@ -24,14 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from mcubed.bvh import read_bvh
-from mcubed.evaluate import (
-    correspondence_bodies,
-    evaluate,
-    format_evaluation,
-    mesh_reconstruction,
-)
+from mcubed.evaluate import evaluate, format_evaluation
 from mcubed.export import motion_arrays
 from mcubed.mesh_files import load_mesh_sequence, mesh_sequence_volumes
+from mcubed.mesh_scores import correspondence_bodies, mesh_reconstruction
 from mcubed.pipeline import run
 from mcubed.synth.bvh_body import bvh_model
 from mcubed.synth.render import render_sequence

@@ -376,7 +376,7 @@ def test_bad_result_files(tmp_path):
 
 
 def test_mesh_reconstruction_against_one_rigid_motion():
-    from mcubed.evaluate import mesh_reconstruction
+    from mcubed.mesh_scores import mesh_reconstruction
     from mcubed.volumes import make_grid
 
     # Two rigid halves of a point set: the left one still, the right one turning
@@ -401,7 +401,7 @@ def test_mesh_reconstruction_against_one_rigid_motion():
 
 
 def test_correspondence_bodies_find_the_rigid_parts_of_vertex_paths():
-    from mcubed.evaluate import correspondence_bodies
+    from mcubed.mesh_scores import correspondence_bodies
     from mcubed.volumes import make_grid
 
     # The two halves of test_mesh_reconstruction_against_one_rigid_motion, with

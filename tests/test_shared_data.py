@@ -117,7 +117,7 @@ def test_horse_gallop_96_bodies_move_the_mesh_better_than_one_rigid_motion(horse
     """At 96³ both hind legs' upper parts come out in one body on some machines,
     whose registration is lost: tracked as a lost body, it moves the mesh to
     61.7 per mille (117.9 before, on the machine of stops 24-25)."""
-    from mcubed.evaluate import mesh_reconstruction
+    from mcubed.mesh_scores import mesh_reconstruction
 
     mesh, occupancy, grid, result = horse96
     rec = mesh_reconstruction(mesh.vertices, result.body_transforms, np.argwhere(occupancy[0]),
@@ -135,7 +135,7 @@ def test_horse_gallop_legs_tracked_on_their_own_surface():
     27.2 per mille against one rigid motion's 80.7 (29.0 on the machine of
     stop 23 without the remembered poses, 31.6 from the first joints, 60.4 when
     the legs were fitted to the whole surface)."""
-    from mcubed.evaluate import mesh_reconstruction
+    from mcubed.mesh_scores import mesh_reconstruction
     from mcubed.mesh_files import load_mesh_sequence, mesh_sequence_volumes
 
     mesh = load_mesh_sequence(HORSE)
