@@ -558,12 +558,6 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0, volumes=Non
         gt, gt_source = ground_truth, "ground truth"
     else:
         gt, gt_source = GroundTruth.load(ground_truth), str(ground_truth)
-        if truth_volumes is None and volumes is not None:
-            solid = Path(ground_truth).parent / "solid"
-            if (solid / "grid.json").is_file():
-                from .volumes import open_volumes
-
-                truth_volumes = open_volumes(solid)
     res = _load_result(result)
     if volumes is not None and not _same_grid(res, gt) and isinstance(volumes, (str, Path)):
         volumes = _input_volumes(Path(volumes), res)
@@ -625,6 +619,12 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0, volumes=Non
         # its joints compare; its labels only once the truth's are carried onto
         # its voxels, which needs both sides' occupancy.
         origin, size, shape = res.grid
+        if volumes is not None and truth_volumes is None and not isinstance(ground_truth, GroundTruth):
+            solid = Path(ground_truth).parent / "solid"
+            if (solid / "grid.json").is_file():
+                from .volumes import open_volumes
+
+                truth_volumes = open_volumes(solid)
         if volumes is not None and truth_volumes is not None:
             true_labels = carried_labels(res, gt, volumes, truth_volumes)
             outside = float(np.mean(true_labels < 0)) if true_labels.size else 0.0
@@ -653,10 +653,9 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0, volumes=Non
             raise InputError(res.source, f"frame {t} has {n_r} labelled voxels, ground truth {n_g}")
         true_labels = np.asarray(gt.voxel_labels, dtype=np.int64)
     if true_labels is not None:
-        true = np.asarray(true_labels, dtype=np.int64)
-        if true.size and true.max() >= groups.size:
-            raise InputError(gt_source, f"voxel label {int(true.max())} but only {groups.size} bodies")
-        true = np.where(true >= 0, groups[np.maximum(true, 0)] if groups.size else -1, -1)
+        if true_labels.size and true_labels.max() >= groups.size:
+            raise InputError(gt_source, f"voxel label {int(true_labels.max())} but only {groups.size} bodies")
+        true = np.where(true_labels >= 0, groups[np.maximum(true_labels, 0)] if groups.size else -1, -1)
         purity, coverage, f, n_vox, unassigned, n_clusters, table, row_ids = _segmentation(
             res.voxel_labels, true, max(n_true, 1))
         if n_pred_bodies is None:
@@ -664,7 +663,7 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0, volumes=Non
         if table is not None:
             bodies = _compositions(table, row_ids, res.body_names, ["+".join(m) for m in members])
         first = slice(int(res.voxel_label_offsets[0]), int(res.voxel_label_offsets[1]))
-        pose_err, root_pose_err = _pose_errors(res, gt, np.asarray(true_labels[first], dtype=np.int64))
+        pose_err, root_pose_err = _pose_errors(res, gt, true_labels[first])
 
     cv_med, cv_max = _bone_cv(res.joint_positions, res.joint_parents, voxel)
     gcv_med, gcv_max = _bone_cv(gt_pos, np.asarray(gt.joint_parents), voxel)
