@@ -450,7 +450,7 @@ def test_a_result_on_another_grid_compares_joints_not_labels():
 
 def _hull_case(n_frames: int = 3):
     """A truth whose labels follow a solid box (two bodies along x) on its grid,
-    and a result on another grid, a third of a voxel off and one voxel larger
+    and a result on another grid, 0.3 of a voxel off and one voxel larger
     each way, whose input is the box plus a phantom slab on top (a visual hull
     adds volume)."""
     from mcubed.volumes import VolumeSequence, make_grid
