@@ -16,7 +16,8 @@ at the true joints (voxels), the truth's labels carried onto the hull's voxels
 (its phantom volume unscored; `mcubed.evaluate.carried_labels`).
 
 Subjects: the CMU 131_01 walk from ``../shared/data`` (default when present;
-every ``--every``-th frame of the 120 fps take) or a built-in subject.
+every ``--every``-th frame of the 120 fps take from frame ``--start``) or a
+built-in subject.
 
 Usage::
 
@@ -24,12 +25,15 @@ Usage::
         [--cameras 8] [--size 640x480] [--voxel-size 0.02] [--frames N] [--studio DIR]
     python benchmarks/bench_studio.py --robustness [...]
     python benchmarks/bench_studio.py --subject human --frames 90 --seeds 0,1,2
+    python benchmarks/bench_studio.py --starts 0,1,2,3
 
 ``--studio DIR`` keeps the rendered studio there and reuses it when it exists
 (``DIR_s<seed>`` for each of several ``--seeds``). A single seed's figures move
 a long way with small changes to the silhouettes; ``--seeds`` renders a studio
 per seed (the built-in subject's motion phases and the sensor noise) and adds a
-line of the key joints over all of them.
+line of the key joints over all of them. ``--starts`` does the same for the
+CMU walk: one studio per first frame of the take (``DIR_o<start>``), the same
+walk sampled a 120th of a second apart.
 
 ``--robustness`` runs the default pipeline on the same grid through degraded
 acquisitions instead, one row each: the clean studio; silhouette noise, a
@@ -71,7 +75,9 @@ def _f(v, spec: str) -> str:
 
 def _subject(args):
     if args.subject == "cmu":
-        seq = bvh_model(read_bvh(args.data / "cmu_131_01_walk.bvh"), frame_step=args.every)
+        motion = read_bvh(args.data / "cmu_131_01_walk.bvh")
+        motion = replace(motion, values=motion.values[args.start:])
+        seq = bvh_model(motion, frame_step=args.every)
         if args.frames:
             seq = replace(seq, body_transforms=seq.body_transforms[: args.frames])
         return seq
@@ -217,6 +223,10 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=None)
     ap.add_argument("--every", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--start", type=int, default=0, help="first frame of the CMU take (120 fps)")
+    ap.add_argument("--starts", default=None,
+                    help="comma-separated first frames of the CMU take, one studio each, then the "
+                         "key joints over all of them")
     ap.add_argument("--seeds", default=None,
                     help="comma-separated seeds of a built-in subject's motion (and of the sensor "
                          "noise), one studio each, then the key joints over all of them")
@@ -226,26 +236,34 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.subject is None:
         args.subject = "cmu" if (args.data / "cmu_131_01_walk.bvh").exists() else "human"
-    seeds = [int(v) for v in args.seeds.split(",")] if args.seeds else [args.seed]
+    if args.starts and args.subject != "cmu":
+        ap.error("--starts is for the CMU walk; a built-in subject takes --seeds")
+    # One studio per variant: a seed of the built-in subject, or a first frame of the take.
+    if args.starts:
+        key, values = "start", [int(v) for v in args.starts.split(",")]
+    else:
+        key, values = "seed", [int(v) for v in args.seeds.split(",")] if args.seeds else [args.seed]
     if args.robustness:
-        seeds = seeds[:1]
+        values = values[:1]
     found = total = 0
-    errors = []  # every found key joint's error over the seeds (world units)
+    errors = []  # every found key joint's error over the variants (world units)
     f_values, poses = [], []
-    for seed in seeds:
+    for value in values:
         studio_arg = args.studio
-        if studio_arg is not None and len(seeds) > 1:
-            studio_arg = studio_arg.with_name(f"{studio_arg.name}_s{seed}")
-        ev = run_studio(argparse.Namespace(**{**vars(args), "seed": seed}), studio_arg)
+        if studio_arg is not None and len(values) > 1:
+            studio_arg = studio_arg.with_name(f"{studio_arg.name}_{'s' if key == 'seed' else 'o'}{value}")
+        if len(values) > 1:
+            print(f"{key} {value}:")
+        ev = run_studio(argparse.Namespace(**{**vars(args), key: value}), studio_arg)
         if ev is not None:
             found += ev.n_key_found
             total += ev.n_key_joints
             errors += [j.error_voxels * ev.voxel_size for j in ev.joints if j.key and j.found]
             f_values += [ev.f_measure] if ev.f_measure is not None else []
             poses += [ev.pose_error_voxels] if ev.pose_error_voxels is not None else []
-    if len(seeds) > 1:
-        print(f"seeds {','.join(map(str, seeds))}: key joints {found}/{total}, mean key error "
-              f"{_f(float(np.mean(errors)) if errors else None, '.4f')} over the found ones, mean F "
+    if len(values) > 1:
+        print(f"{key}s {','.join(map(str, values))}: key joints {found}/{total}, mean key error "
+              f"{_f(100 * float(np.mean(errors)) if errors else None, '.2f')} cm over the found ones, mean F "
               f"{_f(float(np.mean(f_values)) if f_values else None, '.3f')}, body poses "
               f"{_f(float(np.mean(poses)) if poses else None, '.2f')} voxels (default joints)")
     return 0
