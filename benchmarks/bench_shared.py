@@ -6,12 +6,14 @@
   single rigid motion of the whole mesh (`mcubed.mesh_scores.mesh_reconstruction`).
 * CMU 131_01 walk: a capsule body driven by the BVH, voxelised on a studio-like
   box grid of 2 cm voxels around the whole walk (``--cmu-voxel``), run with the
-  defaults and scored against the BVH's own joints.
+  defaults and scored against the BVH's own joints. ``--cmu-starts 0,1,2,3``
+  runs the walk once per first frame of the 120 fps take (the same walk sampled
+  a 120th of a second apart) and adds the key joints over all of them.
 
 Usage::
 
     python benchmarks/bench_shared.py [--resolution 128] [--cmu-voxel 0.02] [--cmu-step 4]
-                                      [--only horse|cmu] [--data ../shared/data]
+                                      [--cmu-starts 0] [--only horse|cmu] [--data ../shared/data]
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -73,19 +76,23 @@ def horse(data: Path, resolution: int) -> None:
           f"rigid motions: {cmp['recovered_segmentation_error']:.1f} ‰")
 
 
-def cmu(data: Path, voxel_size: float, frame_step: int = 4) -> None:
+def cmu(data: Path, voxel_size: float, frame_step: int = 4, start_frame: int = 0):
+    """The walk from frame ``start_frame`` of the take; returns its evaluation."""
     take = read_bvh(data / "cmu_131_01_walk.bvh")
+    take = replace(take, values=take.values[start_frame:])
     seq = bvh_model(take, frame_step=frame_step)
     occ, grid, gt = render_sequence(seq, voxel_size=voxel_size)
     start = time.perf_counter()
     result = run(VolumeSequence.from_array(occ, grid, source="cmu"))
     seconds = time.perf_counter() - start
     shape = "×".join(str(n) for n in grid.shape)
-    print(f"\nCMU 131_01 walk, {occ.shape[0]} frames at {seq.fps:.0f} fps, {shape} grid "
+    print(f"\nCMU 131_01 walk from frame {start_frame}, {occ.shape[0]} frames at {seq.fps:.0f} fps, {shape} grid "
           f"({grid.voxel_size * 100:.1f} cm voxels): {result.n_bodies} bodies, {seconds:.1f} s "
           f"({1000 * seconds / occ.shape[0]:.0f} ms/frame)")
     print(describe(result))
-    print(format_evaluation(evaluate(motion_arrays(result), gt)))
+    ev = evaluate(motion_arrays(result), gt)
+    print(format_evaluation(ev))
+    return ev
 
 
 def main(argv=None) -> int:
@@ -94,6 +101,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cmu-voxel", type=float, default=0.02, help="voxel size for the CMU walk (m)")
     ap.add_argument("--cmu-step", type=int, default=4,
                     help="keep every n-th frame of the 120 fps walk (4: 30 fps, 1: all)")
+    ap.add_argument("--cmu-starts", default="0",
+                    help="comma-separated first frames of the 120 fps take, one run each")
     ap.add_argument("--only", choices=("horse", "cmu"), help="run one of the two recordings")
     ap.add_argument("--data", default=os.environ.get("MCUBED_SHARED_DATA", str(DEFAULT_DATA)))
     args = ap.parse_args(argv)
@@ -104,7 +113,13 @@ def main(argv=None) -> int:
     if args.only != "cmu":
         horse(data, args.resolution)
     if args.only != "horse":
-        cmu(data, args.cmu_voxel, args.cmu_step)
+        starts = [int(v) for v in args.cmu_starts.split(",")]
+        evs = [cmu(data, args.cmu_voxel, args.cmu_step, k) for k in starts]
+        if len(evs) > 1:
+            errors = [j.error_voxels * ev.voxel_size for ev in evs for j in ev.joints if j.key and j.found]
+            print(f"\nCMU walk from frames {args.cmu_starts}: key joints {sum(e.n_key_found for e in evs)}/"
+                  f"{sum(e.n_key_joints for e in evs)}, mean key error "
+                  f"{100 * np.mean(errors) if errors else float('nan'):.2f} cm over the found ones")
     return 0
 
 
