@@ -8,10 +8,11 @@ from mcubed.bodies import BodyMotion
 from mcubed.refinement import (
     RefineParameters,
     _join_contact,
+    hidden_parts,
     inconsistency,
     merge_and_prune,
 )
-from mcubed.registration import FrameSurfaces, RegistrationParameters
+from mcubed.registration import FrameSurfaces, RegistrationParameters, Templates, register_frame
 from mcubed.skeleton import contact_counts
 from mcubed.surface import frame_voxels
 
@@ -98,3 +99,73 @@ def test_a_moving_body_whose_own_registration_was_lost_is_not_joined():
                                              probe, reg, params)
     assert mapping.tolist() == [0, 1]
     assert np.array_equal(new_labels, labels)
+
+
+def _trunk_and_limb(angle_deg: float) -> np.ndarray:
+    """A fixed upright cylinder and a thinner one hanging from its bottom,
+    swinging about the x axis through their junction."""
+    a = np.radians(angle_deg)
+    turn = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]])
+    ijk = np.indices((60, 60, 80)).reshape(3, -1).T.astype(float) - JUNCTION
+    trunk = (ijk[:, 2] >= 0) & (ijk[:, 2] <= 24) & (np.hypot(ijk[:, 0], ijk[:, 1]) <= 5)
+    local = ijk @ turn
+    limb = (local[:, 2] <= 0) & (local[:, 2] >= -22) & (np.hypot(local[:, 0], local[:, 1]) <= 4)
+    return (trunk | limb).reshape(60, 60, 80)
+
+
+JUNCTION = np.array([30.0, 30.0, 40.0])
+
+
+def _as_one_body(volumes):
+    """Surface voxels of the first volume as one body whose poses are registered
+    to all of them frame after frame (a compromise when the volumes articulate)."""
+    fvs = [frame_voxels(v) for v in volumes]
+    surfaces = FrameSurfaces([fv.occupied[fv.surface].astype(float) for fv in fvs])
+    points = fvs[0].occupied[fvs[0].surface].astype(float)
+    normals = fvs[0].surface_normals()
+    reg = RegistrationParameters()
+    tpl = Templates(points, normals, np.zeros(len(points), np.int64), 1)
+    rot = np.tile(np.eye(3), (len(volumes), 1, 1, 1))
+    trans = np.zeros((len(volumes), 1, 3))
+    for t in range(1, len(volumes)):
+        rot[t], trans[t], _ = register_frame(tpl, surfaces.tree(t), rot[t - 1], trans[t - 1], reg)
+    return points, normals, BodyMotion(rot, trans), surfaces, reg
+
+
+def test_a_part_that_pulls_its_hosts_pose_is_found_by_the_trimmed_pose():
+    """The limb pulls the one body's pose: part of it stays on the surface under
+    that pose, and leaves it under the pose registered to the body's majority."""
+    angles = [0.0, 10.0, 20.0, 30.0, 20.0, 10.0, 0.0, -10.0, -20.0, -10.0]
+    points, normals, motion, surfaces, reg = _as_one_body([_trunk_and_limb(a) for a in angles])
+    params = RefineParameters()
+    probe = list(range(1, len(angles)))
+    labels = np.zeros(len(points), np.int64)
+    tol = params.min_voxels
+    u = inconsistency(points, labels, motion, surfaces, probe, params.quantile)
+    limb = points[:, 2] < JUNCTION[2] - 1
+    hidden = limb & (u <= tol)
+    assert hidden.sum() > 150  # what the host's own pose keeps on the surface
+    new_labels, new_motion, added = hidden_parts(points, normals, labels, motion, surfaces, probe, reg, params,
+                                                 tol, min_size=12)
+    new = new_labels > 0
+    assert added >= 1 and new_motion.rotations.shape[1] == 1 + added
+    assert (new & hidden).sum() > 40 and not (new & ~limb).any()  # of the limb only
+    assert (inconsistency(points[new], new_labels[new], new_motion, surfaces, probe, params.quantile)
+            <= tol).mean() > 0.9  # explained by its own pose
+
+
+def test_a_rigid_body_gives_no_hidden_part():
+    angles = [0.0, 10.0, 20.0, 30.0, 20.0, 10.0]
+    scenes = [_rod_scene(a) for a in angles]
+    fv0 = frame_voxels(scenes[0][0])
+    points = fv0.occupied[fv0.surface].astype(float)
+    # Every frame is the first one turned as a whole: one rigid body.
+    turns = [turn for _, turn in scenes]
+    frames = [(points - PIVOT) @ turn.T + PIVOT for turn in turns]
+    surfaces = FrameSurfaces([np.unique(np.rint(f), axis=0) for f in frames])
+    motion = BodyMotion(np.stack(turns)[:, None], np.stack([PIVOT - turn @ PIVOT for turn in turns])[:, None])
+    params, reg = RefineParameters(), RegistrationParameters()
+    labels = np.zeros(len(points), np.int64)
+    _, _, added = hidden_parts(points, fv0.surface_normals(), labels, motion, surfaces, list(range(1, len(angles))),
+                               reg, params, tol=params.min_voxels, min_size=12)
+    assert added == 0

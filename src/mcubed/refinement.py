@@ -59,6 +59,14 @@ class RefineParameters:
     min_body : float
         Bodies with fewer reference voxels than this fraction of the subject's are
         given to the neighbour they touch most.
+    hidden : bool
+        Also look for parts that pull their host's pose (see `hidden_parts`).
+        Off by default: measured on too few subjects to be the default yet
+        (docs/results.md, stop 29).
+    anchor_share : float
+        Share of a body's surface voxels its trimmed pose is registered to.
+    anchor_rounds : int
+        Rounds of that trimmed registration.
     probe_frames : int
         Frames, spread evenly over the sequence, in which motion consistency is
         tested.
@@ -74,6 +82,9 @@ class RefineParameters:
     merge_iterations: int = 2
     min_body: float = 0.008
     probe_frames: int = 24
+    hidden: bool = False
+    anchor_share: float = 0.6
+    anchor_rounds: int = 3
 
 
 def inconsistency(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,
@@ -190,40 +201,133 @@ def find_missed_bodies(
         if comp.size < min_size:
             continue
         host = int(np.bincount(labels[comp]).argmax())
-        # Voxels given to the wrong neighbour (near a joint) are explained by that
-        # neighbour's pose: they change hands, they are not a new part.
-        around = np.unique(labels[np.concatenate(near.query_ball_point(surface_points[comp], r=3.0))])
-        best_body, best_frac = -1, 0.0
-        for b in around:
-            if b == host:
-                continue
-            u_b = inconsistency(surface_points[comp], np.full(comp.size, b), motion, surfaces, probe,
-                                params.quantile)
-            frac = float((u_b <= tol).mean())
-            if frac > best_frac:
-                best_body, best_frac = int(b), frac
-        if best_frac >= 0.7:
-            labels[comp] = best_body
-            continue
-        tpl = Templates(surface_points[comp], surface_normals[comp], np.zeros(comp.size, np.int64), 1)
-
-        def with_part(frames):
-            rot, trans, _ = track_part(tpl, host, motion, surfaces, reg, frames)
-            return BodyMotion(np.concatenate([motion.rotations, rot[:, None]], axis=1),
-                              np.concatenate([motion.translations, trans[:, None]], axis=1))
-
-        trial = labels.copy()
-        trial[comp] = motion.rotations.shape[1]
-        # Judge the candidate on the probe frames alone (a cheap chain of
-        # registrations); only a real part is tracked through every frame.
-        u_new = inconsistency(surface_points[comp], trial[comp], with_part(probe), surfaces, probe,
-                              params.quantile)
-        # A real part is explained by a pose of its own.
-        if np.median(u_new) > 0.5 * tol:
-            continue
-        labels, motion = trial, with_part(None)
-        added += 1
+        labels, motion, new = _settle(surface_points, surface_normals, comp, host, labels, motion, surfaces, probe,
+                                      reg, params, tol, near)
+        added += new
+    if params.hidden:
+        labels, motion, more = hidden_parts(surface_points, surface_normals, labels, motion, surfaces, probe, reg,
+                                            params, tol, min_size, near)
+        added += more
     return labels, motion, added, u
+
+
+def _settle(points, normals, comp, host, labels, motion, surfaces, probe, reg, params, tol,
+            near) -> tuple[np.ndarray, BodyMotion, bool]:
+    """Give unexplained voxels ``comp`` of body ``host`` to the neighbour whose
+    pose explains them, or make them a body of their own if a pose of their own
+    does; returns the labels, the motion and whether a body was added."""
+    # Voxels given to the wrong neighbour (near a joint) are explained by that
+    # neighbour's pose: they change hands, they are not a new part.
+    around = np.unique(labels[np.concatenate(near.query_ball_point(points[comp], r=3.0))])
+    best_body, best_frac = -1, 0.0
+    for b in around:
+        if b == host:
+            continue
+        u_b = inconsistency(points[comp], np.full(comp.size, b), motion, surfaces, probe, params.quantile)
+        frac = float((u_b <= tol).mean())
+        if frac > best_frac:
+            best_body, best_frac = int(b), frac
+    labels = labels.copy()
+    if best_frac >= 0.7:
+        labels[comp] = best_body
+        return labels, motion, False
+    tpl = Templates(points[comp], normals[comp], np.zeros(comp.size, np.int64), 1)
+
+    def with_part(frames):
+        rot, trans, _ = track_part(tpl, host, motion, surfaces, reg, frames)
+        return BodyMotion(np.concatenate([motion.rotations, rot[:, None]], axis=1),
+                          np.concatenate([motion.translations, trans[:, None]], axis=1))
+
+    # Judge the candidate on the probe frames alone (a cheap chain of
+    # registrations); only a real part is tracked through every frame.
+    u_new = inconsistency(points[comp], np.full(comp.size, motion.rotations.shape[1]), with_part(probe),
+                          surfaces, probe, params.quantile)
+    # A real part is explained by a pose of its own.
+    if np.median(u_new) > 0.5 * tol:
+        return labels, motion, False
+    labels[comp] = motion.rotations.shape[1]
+    return labels, with_part(None), True
+
+
+def hidden_parts(points: np.ndarray, normals: np.ndarray, labels: np.ndarray, motion: BodyMotion,
+                 surfaces: FrameSurfaces, probe: list[int], reg: RegistrationParameters,
+                 params: RefineParameters, tol: float, min_size: int,
+                 near: cKDTree | None = None) -> tuple[np.ndarray, BodyMotion, int]:
+    """Parts that a body's own pose keeps on the surface by bending to them.
+
+    A body registered as one piece can hold a missed part large enough to pull
+    its pose (a thigh left in the pelvis): the pose then compromises between the
+    two, and under it both stay close enough to the surface for the test of
+    `find_missed_bodies`. Each body is registered again on the probe frames,
+    trimmed: to the ``params.anchor_share`` of its voxels its pose explains
+    best, then again to those the new pose explains best, ``params.anchor_rounds``
+    times. The pose settles on the body's majority, and a part that pulled
+    the first one leaves the surface under it. Such voxels, where the body's
+    own pose had kept them on the surface, go to the neighbour whose pose
+    explains them or become a body when a pose of their own does, as in
+    `find_missed_bodies`.
+
+    Parameters
+    ----------
+    points, normals : ndarray [S, 3]
+        Reference-frame surface voxels and their normals.
+    labels : ndarray [S] int
+    motion : BodyMotion
+    surfaces : FrameSurfaces
+    probe : list of int
+    reg : RegistrationParameters
+    params : RefineParameters
+    tol : float
+        Inconsistency beyond which a voxel is unexplained (voxels).
+    min_size : int
+        Fewest surface voxels of a new part.
+    near : cKDTree, optional
+        Of ``points``.
+
+    Returns
+    -------
+    labels, motion, added
+    """
+    u = inconsistency(points, labels, motion, surfaces, probe, params.quantile)
+    near = cKDTree(points) if near is None else near
+    counts = np.bincount(labels, minlength=motion.rotations.shape[1])
+    hosts = np.flatnonzero(counts >= 4 * min_size)
+    if hosts.size == 0 or not len(probe):
+        return labels, motion, 0
+    slot = np.full(motion.rotations.shape[1], -1)
+    slot[hosts] = np.arange(hosts.size)
+    member = np.flatnonzero(slot[labels] >= 0)
+    owner = slot[labels[member]]
+    rot = motion.rotations[:, hosts].copy()
+    trans = motion.translations[:, hosts].copy()
+    anchor = np.ones(member.size, bool)
+    for _ in range(params.anchor_rounds):
+        idx = np.concatenate([_thin(member[anchor & (owner == h)], reg.max_template_points)
+                              for h in range(hosts.size)])
+        tpl = Templates(points[idx], normals[idx], slot[labels[idx]], hosts.size)
+        for t in probe:
+            rot[t], trans[t], _ = register_frame(tpl, surfaces.tree(t), motion.rotations[t, hosts],
+                                                 motion.translations[t, hosts], reg)
+        u_a = inconsistency(points[member], owner, BodyMotion(rot, trans), surfaces, probe, params.quantile)
+        anchor = np.zeros(member.size, bool)
+        for h in range(hosts.size):
+            own = owner == h
+            anchor[own] = u_a[own] <= np.quantile(u_a[own], params.anchor_share)
+    off = np.zeros(len(points), bool)
+    off[member] = (u_a > tol) & (u[member] <= tol)
+    added = 0
+    for h, host in enumerate(hosts):
+        for comp in _components(points, off & (labels == host)):
+            if comp.size >= min_size:
+                labels, motion, new = _settle(points, normals, comp, host, labels, motion, surfaces, probe, reg,
+                                              params, tol, near)
+                added += new
+    return labels, motion, added
+
+
+def _thin(idx: np.ndarray, most: int) -> np.ndarray:
+    """At most ``most`` of ``idx``, evenly spread."""
+    return idx if idx.size <= most else idx[np.linspace(0, idx.size - 1, most).round().astype(int)]
 
 
 def refine_bodies(
@@ -320,11 +424,7 @@ def _one_body(points, normals, labels, small, large, motion, surfaces, probe, re
     if sel_s.size == 0 or sel_l.size == 0:
         return True, np.zeros(0, np.intp), np.zeros(0)
 
-    def thin(idx):
-        return idx if idx.size <= reg.max_template_points else idx[
-            np.linspace(0, idx.size - 1, reg.max_template_points).round().astype(int)]
-
-    sel_s, sel_l = thin(sel_s), thin(sel_l)
+    sel_s, sel_l = _thin(sel_s, reg.max_template_points), _thin(sel_l, reg.max_template_points)
     # Cheap first look: carried by the larger body's own pose, does the smaller
     # one stay on the surface about as well as by its own? If far worse, no
     # common pose will do (a shared pose only differs from the larger one's where
