@@ -12,6 +12,7 @@ from mcubed.refinement import (
     inconsistency,
     merge_and_prune,
 )
+from mcubed.labelling import nearest_labels
 from mcubed.registration import FrameSurfaces, RegistrationParameters, Templates, register_frame
 from mcubed.skeleton import contact_counts
 from mcubed.surface import frame_voxels
@@ -132,11 +133,14 @@ def _as_one_body(volumes):
     return points, normals, BodyMotion(rot, trans), surfaces, reg
 
 
-def test_a_part_that_pulls_its_hosts_pose_is_found_by_the_trimmed_pose():
+def test_a_part_that_pulls_its_hosts_pose_is_found_and_the_rest_stays_one_body():
     """The limb pulls the one body's pose: part of it stays on the surface under
-    that pose, and leaves it under the pose registered to the body's majority."""
+    that pose, and leaves it under the pose of the trunk's half. Whatever else
+    the halves cut off, the merge joins again: the trunk ends as one body and
+    the limb's far end as another."""
     angles = [0.0, 10.0, 20.0, 30.0, 20.0, 10.0, 0.0, -10.0, -20.0, -10.0]
-    points, normals, motion, surfaces, reg = _as_one_body([_trunk_and_limb(a) for a in angles])
+    volumes = [_trunk_and_limb(a) for a in angles]
+    points, normals, motion, surfaces, reg = _as_one_body(volumes)
     params = RefineParameters()
     probe = list(range(1, len(angles)))
     labels = np.zeros(len(points), np.int64)
@@ -147,11 +151,17 @@ def test_a_part_that_pulls_its_hosts_pose_is_found_by_the_trimmed_pose():
     assert hidden.sum() > 150  # what the host's own pose keeps on the surface
     new_labels, new_motion, added = hidden_parts(points, normals, labels, motion, surfaces, probe, reg, params,
                                                  tol, min_size=12)
-    new = new_labels > 0
     assert added >= 1 and new_motion.rotations.shape[1] == 1 + added
-    assert (new & hidden).sum() > 40 and not (new & ~limb).any()  # of the limb only
-    assert (inconsistency(points[new], new_labels[new], new_motion, surfaces, probe, params.quantile)
-            <= tol).mean() > 0.9  # explained by its own pose
+    assert (new_labels[hidden] > 0).sum() > 60
+    fv0 = frame_voxels(volumes[0])
+    all_labels = nearest_labels(fv0.occupied.astype(float), points, new_labels)
+    merged, _, _ = merge_and_prune(fv0.occupied, fv0.surface, normals, all_labels, new_motion, surfaces, probe, reg,
+                                   params)
+    z = fv0.occupied[:, 2]
+    assert merged.max() == 1
+    trunk_body = np.bincount(merged[z > JUNCTION[2] + 1]).argmax()
+    assert (merged[z > JUNCTION[2] + 1] == trunk_body).all()  # the trunk whole
+    assert (merged[z < JUNCTION[2] - 12] != trunk_body).mean() > 0.9  # the limb's far half apart
 
 
 def test_a_rigid_body_gives_no_hidden_part():

@@ -60,13 +60,13 @@ class RefineParameters:
         Bodies with fewer reference voxels than this fraction of the subject's are
         given to the neighbour they touch most.
     hidden : bool
-        Also look for parts that pull their host's pose (see `hidden_parts`).
-        Off by default: measured on too few subjects to be the default yet
-        (docs/results.md, stop 29).
-    anchor_share : float
-        Share of a body's surface voxels its trimmed pose is registered to.
-    anchor_rounds : int
-        Rounds of that trimmed registration.
+        Also look for parts that pull their host's pose (`hidden_parts`). Off
+        by default: it finds more of the CMU walk's and the quadruped's
+        joints, but in the first round alone not more of the human hull's,
+        and in every round it cuts the horse's flexing trunk into badly
+        tracked pieces (docs/results.md, stop 29).
+    hidden_rounds : int
+        Rounds of `refine_bodies`, the first ones, in which it runs.
     probe_frames : int
         Frames, spread evenly over the sequence, in which motion consistency is
         tested.
@@ -83,8 +83,7 @@ class RefineParameters:
     min_body: float = 0.008
     probe_frames: int = 24
     hidden: bool = False
-    anchor_share: float = 0.6
-    anchor_rounds: int = 3
+    hidden_rounds: int = 1
 
 
 def inconsistency(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,
@@ -212,25 +211,27 @@ def find_missed_bodies(
 
 
 def _settle(points, normals, comp, host, labels, motion, surfaces, probe, reg, params, tol,
-            near) -> tuple[np.ndarray, BodyMotion, bool]:
+            near, hand_over: bool = True) -> tuple[np.ndarray, BodyMotion, bool]:
     """Give unexplained voxels ``comp`` of body ``host`` to the neighbour whose
-    pose explains them, or make them a body of their own if a pose of their own
-    does; returns the labels, the motion and whether a body was added."""
-    # Voxels given to the wrong neighbour (near a joint) are explained by that
-    # neighbour's pose: they change hands, they are not a new part.
-    around = np.unique(labels[np.concatenate(near.query_ball_point(points[comp], r=3.0))])
-    best_body, best_frac = -1, 0.0
-    for b in around:
-        if b == host:
-            continue
-        u_b = inconsistency(points[comp], np.full(comp.size, b), motion, surfaces, probe, params.quantile)
-        frac = float((u_b <= tol).mean())
-        if frac > best_frac:
-            best_body, best_frac = int(b), frac
+    pose explains them (if ``hand_over``), or make them a body of their own if a
+    pose of their own does; returns the labels, the motion and whether a body
+    was added."""
     labels = labels.copy()
-    if best_frac >= 0.7:
-        labels[comp] = best_body
-        return labels, motion, False
+    if hand_over:
+        # Voxels given to the wrong neighbour (near a joint) are explained by
+        # that neighbour's pose: they change hands, they are not a new part.
+        around = np.unique(labels[np.concatenate(near.query_ball_point(points[comp], r=3.0))])
+        best_body, best_frac = -1, 0.0
+        for b in around:
+            if b == host:
+                continue
+            u_b = inconsistency(points[comp], np.full(comp.size, b), motion, surfaces, probe, params.quantile)
+            frac = float((u_b <= tol).mean())
+            if frac > best_frac:
+                best_body, best_frac = int(b), frac
+        if best_frac >= 0.7:
+            labels[comp] = best_body
+            return labels, motion, False
     tpl = Templates(points[comp], normals[comp], np.zeros(comp.size, np.int64), 1)
 
     def with_part(frames):
@@ -258,14 +259,11 @@ def hidden_parts(points: np.ndarray, normals: np.ndarray, labels: np.ndarray, mo
     A body registered as one piece can hold a missed part large enough to pull
     its pose (a thigh left in the pelvis): the pose then compromises between the
     two, and under it both stay close enough to the surface for the test of
-    `find_missed_bodies`. Each body is registered again on the probe frames,
-    trimmed: to the ``params.anchor_share`` of its voxels its pose explains
-    best, then again to those the new pose explains best, ``params.anchor_rounds``
-    times. The pose settles on the body's majority, and a part that pulled
-    the first one leaves the surface under it. Such voxels, where the body's
-    own pose had kept them on the surface, go to the neighbour whose pose
-    explains them or become a body when a pose of their own does, as in
-    `find_missed_bodies`.
+    `find_missed_bodies`. Each half of the body, cut across its longest axis at
+    the median, is registered alone on the probe frames from the body's pose;
+    under the pose of the half without the part, the part leaves the surface.
+    Such voxels, flagged mostly outside the half, become a body when a pose of
+    their own explains them, as in `find_missed_bodies`.
 
     Parameters
     ----------
@@ -280,7 +278,8 @@ def hidden_parts(points: np.ndarray, normals: np.ndarray, labels: np.ndarray, mo
     tol : float
         Inconsistency beyond which a voxel is unexplained (voxels).
     min_size : int
-        Fewest surface voxels of a new part.
+        Fewest surface voxels of a new part; bodies of fewer than four times
+        this many are not cut.
     near : cKDTree, optional
         Of ``points``.
 
@@ -288,40 +287,37 @@ def hidden_parts(points: np.ndarray, normals: np.ndarray, labels: np.ndarray, mo
     -------
     labels, motion, added
     """
-    u = inconsistency(points, labels, motion, surfaces, probe, params.quantile)
     near = cKDTree(points) if near is None else near
-    counts = np.bincount(labels, minlength=motion.rotations.shape[1])
-    hosts = np.flatnonzero(counts >= 4 * min_size)
-    if hosts.size == 0 or not len(probe):
-        return labels, motion, 0
-    slot = np.full(motion.rotations.shape[1], -1)
-    slot[hosts] = np.arange(hosts.size)
-    member = np.flatnonzero(slot[labels] >= 0)
-    owner = slot[labels[member]]
-    rot = motion.rotations[:, hosts].copy()
-    trans = motion.translations[:, hosts].copy()
-    anchor = np.ones(member.size, bool)
-    for _ in range(params.anchor_rounds):
-        idx = np.concatenate([_thin(member[anchor & (owner == h)], reg.max_template_points)
-                              for h in range(hosts.size)])
-        tpl = Templates(points[idx], normals[idx], slot[labels[idx]], hosts.size)
-        for t in probe:
-            rot[t], trans[t], _ = register_frame(tpl, surfaces.tree(t), motion.rotations[t, hosts],
-                                                 motion.translations[t, hosts], reg)
-        u_a = inconsistency(points[member], owner, BodyMotion(rot, trans), surfaces, probe, params.quantile)
-        anchor = np.zeros(member.size, bool)
-        for h in range(hosts.size):
-            own = owner == h
-            anchor[own] = u_a[own] <= np.quantile(u_a[own], params.anchor_share)
-    off = np.zeros(len(points), bool)
-    off[member] = (u_a > tol) & (u[member] <= tol)
     added = 0
-    for h, host in enumerate(hosts):
-        for comp in _components(points, off & (labels == host)):
-            if comp.size >= min_size:
-                labels, motion, new = _settle(points, normals, comp, host, labels, motion, surfaces, probe, reg,
-                                              params, tol, near)
-                added += new
+    for host in range(motion.rotations.shape[1]):
+        mine = np.flatnonzero(labels == host)
+        if mine.size < 4 * min_size or not len(probe):
+            continue
+        x = points[mine]
+        along = (x - x.mean(axis=0)) @ np.linalg.eigh(np.cov(x.T))[1][:, -1]
+        halves = [mine[along <= np.median(along)], mine[along > np.median(along)]]
+        sel = [_thin(h, reg.max_template_points) for h in halves]
+        tpl = Templates(points[np.concatenate(sel)], normals[np.concatenate(sel)],
+                        np.repeat([0, 1], [len(sel[0]), len(sel[1])]), 2)
+        rot = np.repeat(motion.rotations[:, host][:, None], 2, axis=1)
+        trans = np.repeat(motion.translations[:, host][:, None], 2, axis=1)
+        for t in probe:
+            rot[t], trans[t], _ = register_frame(tpl, surfaces.tree(t), rot[t], trans[t], reg)
+        for h in range(2):
+            mine = np.flatnonzero(labels == host)
+            u_h = inconsistency(points[mine], np.zeros(mine.size, np.int64),
+                                BodyMotion(rot[:, h:h + 1], trans[:, h:h + 1]), surfaces, probe, params.quantile)
+            off = np.zeros(len(points), bool)
+            off[mine] = u_h > tol
+            for comp in _components(points, off):
+                # Flagged mostly inside the half: its own pose is what is off.
+                # Not handed over: the host's pose explained these voxels, so a
+                # neighbour's doing so too (the thigh's lower end under the
+                # shank's pose) says nothing of where they belong.
+                if comp.size >= min_size and np.isin(comp, halves[h]).mean() <= 0.5:
+                    labels, motion, new = _settle(points, normals, comp, host, labels, motion, surfaces, probe,
+                                                  reg, params, tol, near, hand_over=False)
+                    added += new
     return labels, motion, added
 
 
@@ -381,9 +377,10 @@ def refine_bodies(
     labels = refine_reference_labels(occupied, labels, motion, crops, n_bodies)
     if not params.enabled:
         return labels, motion, None
-    for _ in range(params.max_rounds):
+    for round_ in range(params.max_rounds):
         surf_labels, motion, added, u = find_missed_bodies(
-            surf_points, normals, labels[surface], motion, surfaces, probe, reg, params)
+            surf_points, normals, labels[surface], motion, surfaces, probe, reg,
+            params if round_ < params.hidden_rounds else replace(params, hidden=False))
         if not added:
             # Nothing changed since the search measured the voxels (its
             # hand-overs between neighbours are only kept with a new body).
