@@ -61,12 +61,12 @@ class RefineParameters:
         given to the neighbour they touch most.
     hidden : bool
         Also look for parts that pull their host's pose (`hidden_parts`). Off
-        by default: it finds more of the CMU walk's and the quadruped's
-        joints, but in the first round alone not more of the human hull's,
-        and in every round it cuts the horse's flexing trunk into badly
-        tracked pieces (docs/results.md, stop 29).
+        by default: it finds more of the joints of the CMU walk, the
+        quadruped and the human's hull, but it cuts the horse's flexing trunk
+        into badly tracked pieces (docs/results.md, stop 29).
     hidden_rounds : int
-        Rounds of `refine_bodies`, the first ones, in which it runs.
+        Rounds of `refine_bodies`, the first ones, in which it runs (1 spares
+        the horse, and gains little elsewhere).
     probe_frames : int
         Frames, spread evenly over the sequence, in which motion consistency is
         tested.
@@ -83,7 +83,7 @@ class RefineParameters:
     min_body: float = 0.008
     probe_frames: int = 24
     hidden: bool = False
-    hidden_rounds: int = 1
+    hidden_rounds: int = 3
 
 
 def inconsistency(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,
