@@ -10,10 +10,14 @@
   runs the walk once per first frame of the 120 fps take (the same walk sampled
   a 120th of a second apart) and adds the key joints over all of them.
 
+``--hidden-parts`` runs both with the search for parts that pull their host's
+pose (``mcubed run --hidden-parts``), off by default.
+
 Usage::
 
     python benchmarks/bench_shared.py [--resolution 128] [--cmu-voxel 0.02] [--cmu-step 4]
-                                      [--cmu-starts 0] [--only horse|cmu] [--data ../shared/data]
+                                      [--cmu-starts 0] [--only horse|cmu] [--hidden-parts]
+                                      [--data ../shared/data]
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ from mcubed.evaluate import evaluate, format_evaluation
 from mcubed.export import motion_arrays
 from mcubed.mesh_files import load_mesh_sequence, mesh_sequence_volumes
 from mcubed.mesh_scores import correspondence_bodies, mesh_reconstruction
-from mcubed.pipeline import run
+from mcubed.pipeline import Parameters, run
 from mcubed.synth.bvh_body import bvh_model
 from mcubed.synth.render import render_sequence
 from mcubed.volumes import VolumeSequence
@@ -52,13 +56,13 @@ def describe(result) -> str:
     return "\n".join(lines)
 
 
-def horse(data: Path, resolution: int) -> None:
+def horse(data: Path, resolution: int, params: Parameters) -> None:
     mesh = load_mesh_sequence(data / "horse_gallop_mesh_sequence.npz")
     start = time.perf_counter()
     occ, grid = mesh_sequence_volumes(mesh.vertices, mesh.faces, resolution=resolution, fps=mesh.fps, up=1)
     vox = time.perf_counter() - start
     start = time.perf_counter()
-    result = run(VolumeSequence.from_array(occ, grid, source="horse"))
+    result = run(VolumeSequence.from_array(occ, grid, source="horse"), params)
     seconds = time.perf_counter() - start
     print(f"horse gallop, {occ.shape[0]} frames at {resolution}³ (voxelised in {vox:.1f} s): "
           f"{result.n_bodies} bodies, {seconds:.1f} s ({1000 * seconds / occ.shape[0]:.0f} ms/frame)")
@@ -76,14 +80,14 @@ def horse(data: Path, resolution: int) -> None:
           f"rigid motions: {cmp['recovered_segmentation_error']:.1f} ‰")
 
 
-def cmu(data: Path, voxel_size: float, frame_step: int = 4, start_frame: int = 0):
+def cmu(data: Path, voxel_size: float, params: Parameters, frame_step: int = 4, start_frame: int = 0):
     """The walk from frame ``start_frame`` of the take; returns its evaluation."""
     take = read_bvh(data / "cmu_131_01_walk.bvh")
     take = replace(take, values=take.values[start_frame:])
     seq = bvh_model(take, frame_step=frame_step)
     occ, grid, gt = render_sequence(seq, voxel_size=voxel_size)
     start = time.perf_counter()
-    result = run(VolumeSequence.from_array(occ, grid, source="cmu"))
+    result = run(VolumeSequence.from_array(occ, grid, source="cmu"), params)
     seconds = time.perf_counter() - start
     shape = "×".join(str(n) for n in grid.shape)
     print(f"\nCMU 131_01 walk from frame {start_frame}, {occ.shape[0]} frames at {seq.fps:.0f} fps, {shape} grid "
@@ -104,17 +108,22 @@ def main(argv=None) -> int:
     ap.add_argument("--cmu-starts", default="0",
                     help="comma-separated first frames of the 120 fps take, one run each")
     ap.add_argument("--only", choices=("horse", "cmu"), help="run one of the two recordings")
+    ap.add_argument("--hidden-parts", action="store_true",
+                    help="run with refine.hidden (mcubed run --hidden-parts) instead of the defaults")
     ap.add_argument("--data", default=os.environ.get("MCUBED_SHARED_DATA", str(DEFAULT_DATA)))
     args = ap.parse_args(argv)
     data = Path(args.data)
     if not data.is_dir():
         print(f"{data}: no shared data folder; nothing to do")
         return 0
+    params = Parameters()
+    if args.hidden_parts:
+        params = replace(params, refine=replace(params.refine, hidden=True))
     if args.only != "cmu":
-        horse(data, args.resolution)
+        horse(data, args.resolution, params)
     if args.only != "horse":
         starts = [int(v) for v in args.cmu_starts.split(",")]
-        evs = [cmu(data, args.cmu_voxel, args.cmu_step, k) for k in starts]
+        evs = [cmu(data, args.cmu_voxel, params, args.cmu_step, k) for k in starts]
         if len(evs) > 1:
             errors = [j.error_voxels * ev.voxel_size for ev in evs for j in ev.joints if j.key and j.found]
             print(f"\nCMU walk from frames {args.cmu_starts}: key joints {sum(e.n_key_found for e in evs)}/"

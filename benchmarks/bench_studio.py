@@ -26,6 +26,7 @@ Usage::
     python benchmarks/bench_studio.py --robustness [...]
     python benchmarks/bench_studio.py --subject human --frames 90 --seeds 0,1,2
     python benchmarks/bench_studio.py --starts 0,1,2,3
+    python benchmarks/bench_studio.py --subject human --frames 90 --seeds 0,1,2 --hidden-parts
 
 ``--studio DIR`` keeps the rendered studio there and reuses it when it exists
 (``DIR_s<seed>`` for each of several ``--seeds``). A single seed's figures move
@@ -42,6 +43,9 @@ subtraction's raw foreground before the usual morphological cleaning
 (`mcubed.studio.silhouettes.clean_mask`); one camera dropped (the first); and a
 1-pixel calibration error (each camera's principal point moved by one pixel in
 a random direction, the images left as they are).
+
+``--hidden-parts`` runs everything with the search for parts that pull their
+host's pose (``mcubed run --hidden-parts``), off by default.
 """
 
 from __future__ import annotations
@@ -124,8 +128,15 @@ def silhouette_agreement(carver: StudioCarver, studio_dir: Path, count: int = 5)
     return np.array(ious)
 
 
-def robustness(studio, studio_dir: Path, voxel_size: float, seed: int) -> None:
-    """The default pipeline through degraded acquisitions (see the module notes)."""
+def _parameters(args) -> Parameters:
+    """The defaults, with ``--hidden-parts`` the search for parts that pull
+    their host's pose (`mcubed.refinement.hidden_parts`)."""
+    params = Parameters()
+    return replace(params, refine=replace(params.refine, hidden=True)) if args.hidden_parts else params
+
+
+def robustness(studio, studio_dir: Path, voxel_size: float, seed: int, params: Parameters) -> None:
+    """The pipeline through degraded acquisitions (see the module notes)."""
     clean = StudioCarver(studio, CarveOptions(voxel_size=voxel_size))
     grid, models = clean.grid, clean.models
     rng = np.random.default_rng(seed)
@@ -152,7 +163,7 @@ def robustness(studio, studio_dir: Path, voxel_size: float, seed: int) -> None:
     for name, carver, masks_of in cases:
         occupancy = _carved(carver, masks_of)
         volumes = VolumeSequence.from_array(occupancy, carver.grid, source=name)
-        result = run(volumes, Parameters())
+        result = run(volumes, params)
         ev = evaluate(motion_arrays(result), studio_dir / "ground_truth.npz", volumes=volumes)
         print(f"  {name:21s} {occupancy.sum() / len(occupancy):7.0f} {ev.n_key_found:>4d}/{ev.n_key_joints:<4d} "
               f"{_f(ev.key_mean_error_world, '.4f'):>8s} {ev.n_found:>4d}/{ev.n_gt_joints:<4d} "
@@ -179,7 +190,7 @@ def run_studio(args, studio_arg: Path | None):
         if args.robustness:
             print(f"{args.subject}: {studio.n_frames} frames, {len(studio.cameras)} views, "
                   f"visual hulls at {args.voxel_size:g}")
-            robustness(studio, studio_dir, args.voxel_size, args.seed)
+            robustness(studio, studio_dir, args.voxel_size, args.seed, _parameters(args))
             return None
         ious = silhouette_agreement(StudioCarver(studio, CarveOptions(voxel_size=args.voxel_size)), studio_dir)
         print(f"silhouettes by background subtraction against the exact masks ({len(ious)} views): "
@@ -195,7 +206,8 @@ def run_studio(args, studio_arg: Path | None):
         print(f"  {'joints':13s} {'key found':>9s} {'key err':>8s} {'all found':>9s} {'err':>7s} "
               f"{'bone CV med/max %':>17s} {'accel x':>7s} {'F':>6s} {'poses':>5s} {'ms/frame':>8s}")
         default_ev = None
-        for mode, params in {"default": Parameters(), "paper joints": replace(Parameters(), joints="paper")}.items():
+        params = _parameters(args)
+        for mode, params in {"default": params, "paper joints": replace(params, joints="paper")}.items():
             start = time.perf_counter()
             result = run(volumes, params)
             ms = 1000 * (time.perf_counter() - start) / summary["frames"]
@@ -233,6 +245,8 @@ def main(argv=None) -> int:
     ap.add_argument("--studio", type=Path, default=None, help="keep (or reuse) the rendered studio here")
     ap.add_argument("--robustness", action="store_true",
                     help="the default pipeline through degraded silhouettes, cameras and calibration")
+    ap.add_argument("--hidden-parts", action="store_true",
+                    help="run with refine.hidden (mcubed run --hidden-parts) instead of the defaults")
     args = ap.parse_args(argv)
     if args.subject is None:
         args.subject = "cmu" if (args.data / "cmu_131_01_walk.bvh").exists() else "human"
