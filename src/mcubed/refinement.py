@@ -14,6 +14,11 @@ The tolerance is relative: the distance of an explained voxel to the surface is
 the registration's own noise, estimated as the median over all voxels, and a
 voxel is unexplained beyond ``noise_factor`` times that, never below
 ``min_voxels``.
+
+A part large enough to pull its host's registered pose towards its own motion
+(a thigh left in the pelvis) stays within that tolerance under the compromise
+pose. `hidden_parts`, optional (``RefineParameters.hidden``), registers each
+half of a body alone and tests the body under the half's pose instead.
 """
 
 from __future__ import annotations
@@ -162,7 +167,9 @@ def find_missed_bodies(
     reg: RegistrationParameters,
     params: RefineParameters,
 ) -> tuple[np.ndarray, BodyMotion, int, np.ndarray]:
-    """One search for the bodies identification missed (see module notes).
+    """One search for the bodies identification missed (see module notes);
+    with ``params.hidden``, `hidden_parts` then looks for the parts their host's
+    pose bends to.
 
     Parameters
     ----------
