@@ -206,8 +206,8 @@ def run_studio(args, studio_arg: Path | None):
         print(f"  {'joints':13s} {'key found':>9s} {'key err':>8s} {'all found':>9s} {'err':>7s} "
               f"{'bone CV med/max %':>17s} {'accel x':>7s} {'F':>6s} {'poses':>5s} {'ms/frame':>8s}")
         default_ev = None
-        params = _parameters(args)
-        for mode, params in {"default": params, "paper joints": replace(params, joints="paper")}.items():
+        chosen = _parameters(args)
+        for mode, params in {"default": chosen, "paper joints": replace(chosen, joints="paper")}.items():
             start = time.perf_counter()
             result = run(volumes, params)
             ms = 1000 * (time.perf_counter() - start) / summary["frames"]

@@ -102,6 +102,9 @@ def test_a_moving_body_whose_own_registration_was_lost_is_not_joined():
     assert np.array_equal(new_labels, labels)
 
 
+JUNCTION = np.array([30.0, 30.0, 40.0])
+
+
 def _trunk_and_limb(angle_deg: float) -> np.ndarray:
     """A fixed upright cylinder and a thinner one hanging from its bottom,
     swinging about the x axis through their junction."""
@@ -112,9 +115,6 @@ def _trunk_and_limb(angle_deg: float) -> np.ndarray:
     local = ijk @ turn
     limb = (local[:, 2] <= 0) & (local[:, 2] >= -22) & (np.hypot(local[:, 0], local[:, 1]) <= 4)
     return (trunk | limb).reshape(60, 60, 80)
-
-
-JUNCTION = np.array([30.0, 30.0, 40.0])
 
 
 def _as_one_body(volumes):

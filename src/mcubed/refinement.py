@@ -212,19 +212,19 @@ def find_missed_bodies(
         added += new
     if params.hidden:
         labels, motion, more = hidden_parts(surface_points, surface_normals, labels, motion, surfaces, probe, reg,
-                                            params, tol, min_size, near)
+                                            params, tol, min_size)
         added += more
     return labels, motion, added, u
 
 
 def _settle(points, normals, comp, host, labels, motion, surfaces, probe, reg, params, tol,
-            near, hand_over: bool = True) -> tuple[np.ndarray, BodyMotion, bool]:
+            near: cKDTree | None = None) -> tuple[np.ndarray, BodyMotion, bool]:
     """Give unexplained voxels ``comp`` of body ``host`` to the neighbour whose
-    pose explains them (if ``hand_over``), or make them a body of their own if a
-    pose of their own does; returns the labels, the motion and whether a body
-    was added."""
+    pose explains them (if ``near``, a tree of ``points``, is given to find the
+    neighbours), or make them a body of their own if a pose of their own does;
+    returns the labels, the motion and whether a body was added."""
     labels = labels.copy()
-    if hand_over:
+    if near is not None:
         # Voxels given to the wrong neighbour (near a joint) are explained by
         # that neighbour's pose: they change hands, they are not a new part.
         around = np.unique(labels[np.concatenate(near.query_ball_point(points[comp], r=3.0))])
@@ -259,8 +259,7 @@ def _settle(points, normals, comp, host, labels, motion, surfaces, probe, reg, p
 
 def hidden_parts(points: np.ndarray, normals: np.ndarray, labels: np.ndarray, motion: BodyMotion,
                  surfaces: FrameSurfaces, probe: list[int], reg: RegistrationParameters,
-                 params: RefineParameters, tol: float, min_size: int,
-                 near: cKDTree | None = None) -> tuple[np.ndarray, BodyMotion, int]:
+                 params: RefineParameters, tol: float, min_size: int) -> tuple[np.ndarray, BodyMotion, int]:
     """Parts that a body's own pose keeps on the surface by bending to them.
 
     A body registered as one piece can hold a missed part large enough to pull
@@ -287,14 +286,11 @@ def hidden_parts(points: np.ndarray, normals: np.ndarray, labels: np.ndarray, mo
     min_size : int
         Fewest surface voxels of a new part; bodies of fewer than four times
         this many are not cut.
-    near : cKDTree, optional
-        Of ``points``.
 
     Returns
     -------
     labels, motion, added
     """
-    near = cKDTree(points) if near is None else near
     added = 0
     for host in range(motion.rotations.shape[1]):
         mine = np.flatnonzero(labels == host)
@@ -323,7 +319,7 @@ def hidden_parts(points: np.ndarray, normals: np.ndarray, labels: np.ndarray, mo
                 # shank's pose) says nothing of where they belong.
                 if comp.size >= min_size and np.isin(comp, halves[h]).mean() <= 0.5:
                     labels, motion, new = _settle(points, normals, comp, host, labels, motion, surfaces, probe,
-                                                  reg, params, tol, near, hand_over=False)
+                                                  reg, params, tol)
                     added += new
     return labels, motion, added
 
