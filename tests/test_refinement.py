@@ -179,3 +179,27 @@ def test_a_rigid_body_gives_no_hidden_part():
     _, _, added = hidden_parts(points, fv0.surface_normals(), labels, motion, surfaces, list(range(1, len(angles))),
                                reg, params, tol=params.min_voxels, min_size=12)
     assert added == 0
+
+
+def _block_and_slider(shift: float) -> np.ndarray:
+    """A fixed block with a smaller one on its top, slid along it by ``shift`` voxels."""
+    volume = np.zeros((70, 30, 30), bool)
+    volume[5:65, 8:22, 5:15] = True
+    start = int(30 + shift)
+    volume[start:start + 14, 10:20, 15:22] = True
+    return volume
+
+
+def test_a_piece_that_slides_along_its_host_is_no_hidden_part():
+    """The slider's own pose explains it, but it does not turn about a point
+    fixed in its host: so drifts a piece registered alone on a surface that
+    deforms, and a skeleton's joints only turn."""
+    volumes = [_block_and_slider(s) for s in [0, 2, 4, 6, 4, 2, 0, -2, -4, -2]]
+    points, normals, motion, surfaces, reg = _as_one_body(volumes)
+    params = RefineParameters()
+    labels = np.zeros(len(points), np.int64)
+    new_labels, new_motion, added = hidden_parts(points, normals, labels, motion, surfaces,
+                                                 list(range(1, len(volumes))), reg, params,
+                                                 tol=params.min_voxels, min_size=12)
+    assert added == 0 and new_motion.rotations.shape[1] == 1
+    assert (new_labels == 0).all()

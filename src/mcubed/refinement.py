@@ -18,7 +18,9 @@ voxel is unexplained beyond ``noise_factor`` times that, never below
 A part large enough to pull its host's registered pose towards its own motion
 (a thigh left in the pelvis) stays within that tolerance under the compromise
 pose. `hidden_parts`, optional (``RefineParameters.hidden``), registers each
-half of a body alone and tests the body under the half's pose instead.
+half of a body alone and tests the body under the half's pose instead; what it
+frees must also turn about a point fixed in its host, since a piece cut off a
+surface that deforms (a galloping horse's trunk) drifts along it instead.
 """
 
 from __future__ import annotations
@@ -72,6 +74,9 @@ class RefineParameters:
     hidden_rounds : int
         Rounds of `refine_bodies`, the first ones, in which it runs (1 spares
         the horse, and gains little elsewhere).
+    hidden_joint : float
+        A hidden part must turn about a point fixed in its host: the joint, as
+        each of the two carries it, may be this many tolerances apart (RMS).
     probe_frames : int
         Frames, spread evenly over the sequence, in which motion consistency is
         tested.
@@ -89,6 +94,7 @@ class RefineParameters:
     probe_frames: int = 24
     hidden: bool = False
     hidden_rounds: int = 3
+    hidden_joint: float = 1.0
 
 
 def inconsistency(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,
@@ -218,11 +224,13 @@ def find_missed_bodies(
 
 
 def _settle(points, normals, comp, host, labels, motion, surfaces, probe, reg, params, tol,
-            near: cKDTree | None = None) -> tuple[np.ndarray, BodyMotion, bool]:
+            near: cKDTree | None = None, jointed: bool = False) -> tuple[np.ndarray, BodyMotion, bool]:
     """Give unexplained voxels ``comp`` of body ``host`` to the neighbour whose
     pose explains them (if ``near``, a tree of ``points``, is given to find the
-    neighbours), or make them a body of their own if a pose of their own does;
-    returns the labels, the motion and whether a body was added."""
+    neighbours), or make them a body of their own if a pose of their own does
+    (and, if ``jointed``, if that pose turns about a point fixed in the host:
+    `_joint_residual`); returns the labels, the motion and whether a body was
+    added."""
     labels = labels.copy()
     if near is not None:
         # Voxels given to the wrong neighbour (near a joint) are explained by
@@ -248,13 +256,39 @@ def _settle(points, normals, comp, host, labels, motion, surfaces, probe, reg, p
 
     # Judge the candidate on the probe frames alone (a cheap chain of
     # registrations); only a real part is tracked through every frame.
-    u_new = inconsistency(points[comp], np.full(comp.size, motion.rotations.shape[1]), with_part(probe),
+    on_probe = with_part(probe)
+    u_new = inconsistency(points[comp], np.full(comp.size, motion.rotations.shape[1]), on_probe,
                           surfaces, probe, params.quantile)
     # A real part is explained by a pose of its own.
     if np.median(u_new) > 0.5 * tol:
         return labels, motion, False
+    if jointed and _joint_residual(points, comp, labels == host, on_probe, host, probe) > params.hidden_joint * tol:
+        return labels, motion, False
     labels[comp] = motion.rotations.shape[1]
     return labels, with_part(None), True
+
+
+def _joint_residual(points: np.ndarray, comp: np.ndarray, in_host: np.ndarray, motion: BodyMotion, host: int,
+                    probe: list[int]) -> float:
+    """How far (RMS over the probe frames, voxels) the last body of ``motion``,
+    the candidate ``comp``, is from turning about a point fixed in ``host``.
+
+    A piece cut off a surface that bends (a flexing trunk) stays on that
+    surface whatever it does, and its pose drifts along it; a part turns about
+    a joint. The joint is solved as in `mcubed.skeleton.solve_joint`, from the
+    voxels where the candidate touches the rest of its host for the directions
+    its motion leaves open.
+    """
+    from .skeleton import solve_joint
+
+    rest = points[in_host & ~np.isin(np.arange(len(points)), comp)]
+    touching = points[comp]
+    if len(rest):
+        close = cKDTree(rest).query(touching, distance_upper_bound=2.0)[0] < np.inf
+        touching = touching[close] if close.any() else touching
+    sub = BodyMotion(motion.rotations[probe], motion.translations[probe])
+    _, residual = solve_joint(sub, host, motion.rotations.shape[1] - 1, touching.mean(axis=0))
+    return residual
 
 
 def hidden_parts(points: np.ndarray, normals: np.ndarray, labels: np.ndarray, motion: BodyMotion,
@@ -269,7 +303,10 @@ def hidden_parts(points: np.ndarray, normals: np.ndarray, labels: np.ndarray, mo
     the median, is registered alone on the probe frames from the body's pose;
     under the pose of the half without the part, the part leaves the surface.
     Such voxels, flagged mostly outside the half, become a body when a pose of
-    their own explains them, as in `find_missed_bodies`.
+    their own explains them, as in `find_missed_bodies`, and turns about a
+    point fixed in the host (within ``params.hidden_joint`` tolerances): the
+    halves of a host that deforms (a flexing trunk) free pieces too, whose
+    poses slide along the surface.
 
     Parameters
     ----------
@@ -319,7 +356,7 @@ def hidden_parts(points: np.ndarray, normals: np.ndarray, labels: np.ndarray, mo
                 # shank's pose) says nothing of where they belong.
                 if comp.size >= min_size and np.isin(comp, halves[h]).mean() <= 0.5:
                     labels, motion, new = _settle(points, normals, comp, host, labels, motion, surfaces, probe,
-                                                  reg, params, tol)
+                                                  reg, params, tol, jointed=True)
                     added += new
     return labels, motion, added
 
