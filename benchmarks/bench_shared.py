@@ -10,13 +10,13 @@
   runs the walk once per first frame of the 120 fps take (the same walk sampled
   a 120th of a second apart) and adds the key joints over all of them.
 
-``--hidden-parts`` runs both with the search for parts that pull their host's
-pose (``mcubed run --hidden-parts``), off by default.
+``--no-hidden-parts`` runs both without the search for parts that pull their
+host's pose (``mcubed run --no-hidden-parts``).
 
 Usage::
 
     python benchmarks/bench_shared.py [--resolution 128] [--cmu-voxel 0.02] [--cmu-step 4]
-                                      [--cmu-starts 0] [--only horse|cmu] [--hidden-parts]
+                                      [--cmu-starts 0] [--only horse|cmu] [--no-hidden-parts]
                                       [--data ../shared/data]
 """
 
@@ -108,8 +108,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cmu-starts", default="0",
                     help="comma-separated first frames of the 120 fps take, one run each")
     ap.add_argument("--only", choices=("horse", "cmu"), help="run one of the two recordings")
-    ap.add_argument("--hidden-parts", action="store_true",
-                    help="run with refine.hidden (mcubed run --hidden-parts) instead of the defaults")
+    ap.add_argument("--no-hidden-parts", action="store_true",
+                    help="run without refine.hidden (mcubed run --no-hidden-parts)")
     ap.add_argument("--data", default=os.environ.get("MCUBED_SHARED_DATA", str(DEFAULT_DATA)))
     args = ap.parse_args(argv)
     data = Path(args.data)
@@ -117,8 +117,8 @@ def main(argv=None) -> int:
         print(f"{data}: no shared data folder; nothing to do")
         return 0
     params = Parameters()
-    if args.hidden_parts:
-        params = replace(params, refine=replace(params.refine, hidden=True))
+    if args.no_hidden_parts:
+        params = replace(params, refine=replace(params.refine, hidden=False))
     if args.only != "cmu":
         horse(data, args.resolution, params)
     if args.only != "horse":

@@ -26,7 +26,7 @@ Usage::
     python benchmarks/bench_studio.py --robustness [...]
     python benchmarks/bench_studio.py --subject human --frames 90 --seeds 0,1,2
     python benchmarks/bench_studio.py --starts 0,1,2,3
-    python benchmarks/bench_studio.py --subject human --frames 90 --seeds 0,1,2 --hidden-parts
+    python benchmarks/bench_studio.py --subject human --frames 90 --seeds 0,1,2 --no-hidden-parts
 
 ``--studio DIR`` keeps the rendered studio there and reuses it when it exists
 (``DIR_s<seed>`` for each of several ``--seeds``). A single seed's figures move
@@ -44,8 +44,8 @@ subtraction's raw foreground before the usual morphological cleaning
 1-pixel calibration error (each camera's principal point moved by one pixel in
 a random direction, the images left as they are).
 
-``--hidden-parts`` runs everything with the search for parts that pull their
-host's pose (``mcubed run --hidden-parts``), off by default.
+``--no-hidden-parts`` runs everything without the search for parts that pull
+their host's pose (``mcubed run --no-hidden-parts``).
 """
 
 from __future__ import annotations
@@ -129,10 +129,10 @@ def silhouette_agreement(carver: StudioCarver, studio_dir: Path, count: int = 5)
 
 
 def _parameters(args) -> Parameters:
-    """The defaults, with ``--hidden-parts`` the search for parts that pull
-    their host's pose (`mcubed.refinement.hidden_parts`)."""
+    """The defaults, with ``--no-hidden-parts`` without the search for parts
+    that pull their host's pose (`mcubed.refinement.hidden_parts`)."""
     params = Parameters()
-    return replace(params, refine=replace(params.refine, hidden=True)) if args.hidden_parts else params
+    return replace(params, refine=replace(params.refine, hidden=False)) if args.no_hidden_parts else params
 
 
 def robustness(studio, studio_dir: Path, voxel_size: float, seed: int, params: Parameters) -> None:
@@ -245,8 +245,8 @@ def main(argv=None) -> int:
     ap.add_argument("--studio", type=Path, default=None, help="keep (or reuse) the rendered studio here")
     ap.add_argument("--robustness", action="store_true",
                     help="the default pipeline through degraded silhouettes, cameras and calibration")
-    ap.add_argument("--hidden-parts", action="store_true",
-                    help="run with refine.hidden (mcubed run --hidden-parts) instead of the defaults")
+    ap.add_argument("--no-hidden-parts", action="store_true",
+                    help="run without refine.hidden (mcubed run --no-hidden-parts)")
     args = ap.parse_args(argv)
     if args.subject is None:
         args.subject = "cmu" if (args.data / "cmu_131_01_walk.bvh").exists() else "human"

@@ -300,8 +300,9 @@ def test_run_options_reach_the_parameters():
     assert (p.identify.noise_factor, p.identify.t_sp) == (4.0, 1.5)
     assert (p.iterative, p.max_depth, p.refine.enabled, p.joints) == (False, 2, False, "paper")
     assert not p.tracking.enabled and not p.articulation.enabled
-    hidden = parameters_from_args(build_parser().parse_args(["run", "x", "--out", "o", "--hidden-parts"]))
-    assert hidden.refine.hidden and hidden.refine.enabled
+    assert parameters_from_args(build_parser().parse_args(["run", "x", "--out", "o"])).refine.hidden
+    plain = parameters_from_args(build_parser().parse_args(["run", "x", "--out", "o", "--no-hidden-parts"]))
+    assert not plain.refine.hidden and plain.refine.enabled
     if hasattr(p, "workers"):
         args = build_parser().parse_args(["run", "x", "--out", "o", "--workers", "1"])
         assert parameters_from_args(args).workers == 1

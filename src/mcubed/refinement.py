@@ -17,7 +17,7 @@ voxel is unexplained beyond ``noise_factor`` times that, never below
 
 A part large enough to pull its host's registered pose towards its own motion
 (a thigh left in the pelvis) stays within that tolerance under the compromise
-pose. `hidden_parts`, optional (``RefineParameters.hidden``), registers each
+pose. `hidden_parts` (``RefineParameters.hidden``) registers each
 half of a body alone and tests the body under the half's pose instead; what it
 frees must also turn about a point fixed in its host, since a piece cut off a
 surface that deforms (a galloping horse's trunk) drifts along it instead.
@@ -67,16 +67,19 @@ class RefineParameters:
         Bodies with fewer reference voxels than this fraction of the subject's are
         given to the neighbour they touch most.
     hidden : bool
-        Also look for parts that pull their host's pose (`hidden_parts`). Off
-        by default: it finds more of the joints of the CMU walk, the
-        quadruped and the human's hull, but it cuts the horse's flexing trunk
-        into badly tracked pieces (docs/results.md, stop 29).
+        Also look for parts that pull their host's pose (`hidden_parts`): it
+        finds more of the joints of the CMU walk, the quadruped and the
+        human's hull (docs/results.md, stops 29 and 30).
     hidden_rounds : int
-        Rounds of `refine_bodies`, the first ones, in which it runs (1 spares
-        the horse, and gains little elsewhere).
+        Rounds of `refine_bodies`, the first ones, in which it runs.
     hidden_joint : float
         A hidden part must turn about a point fixed in its host: the joint, as
         each of the two carries it, may be this many tolerances apart (RMS).
+        Pieces a flexing trunk sheds slide along it, 4-12 voxels.
+    hidden_size : float
+        Fewest surface voxels of a hidden part, as a multiple of the smallest
+        new part's: a part too small to pull its host's pose is left to the
+        plain test, which sees it leave the surface.
     probe_frames : int
         Frames, spread evenly over the sequence, in which motion consistency is
         tested.
@@ -92,9 +95,10 @@ class RefineParameters:
     merge_iterations: int = 2
     min_body: float = 0.008
     probe_frames: int = 24
-    hidden: bool = False
+    hidden: bool = True
     hidden_rounds: int = 3
-    hidden_joint: float = 1.0
+    hidden_joint: float = 2.0
+    hidden_size: float = 4.0
 
 
 def inconsistency(points: np.ndarray, labels: np.ndarray, motion: BodyMotion,
@@ -321,8 +325,9 @@ def hidden_parts(points: np.ndarray, normals: np.ndarray, labels: np.ndarray, mo
     tol : float
         Inconsistency beyond which a voxel is unexplained (voxels).
     min_size : int
-        Fewest surface voxels of a new part; bodies of fewer than four times
-        this many are not cut.
+        Fewest surface voxels of a new part (a hidden one has
+        ``params.hidden_size`` times as many); bodies of fewer than four
+        times this many are not cut.
 
     Returns
     -------
@@ -354,7 +359,7 @@ def hidden_parts(points: np.ndarray, normals: np.ndarray, labels: np.ndarray, mo
                 # Not handed over: the host's pose explained these voxels, so a
                 # neighbour's doing so too (the thigh's lower end under the
                 # shank's pose) says nothing of where they belong.
-                if comp.size >= min_size and np.isin(comp, halves[h]).mean() <= 0.5:
+                if comp.size >= params.hidden_size * min_size and np.isin(comp, halves[h]).mean() <= 0.5:
                     labels, motion, new = _settle(points, normals, comp, host, labels, motion, surfaces, probe,
                                                   reg, params, tol, jointed=True)
                     added += new

@@ -138,9 +138,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help=f"deepest level of that repetition (default {d.max_depth})")
     ident.add_argument("--no-refine", action="store_true",
                        help="skip the search for bodies identification missed")
-    ident.add_argument("--hidden-parts", action="store_true",
-                       help="also look for parts that pull their host body's pose "
-                            "(each half of a body registered alone; off by default)")
+    ident.add_argument("--no-hidden-parts", action="store_true",
+                       help="do not look for parts that pull their host body's pose "
+                            "(each half of a body registered alone)")
     skel = run.add_argument_group("step 4: skeleton")
     skel.add_argument("--no-tracking", action="store_true",
                       help="do not track bodies that move over twice their thickness per frame, "

@@ -154,8 +154,8 @@ def parameters_from_args(args: argparse.Namespace):
         top["workers"] = args.workers
     if args.no_refine:
         top["refine"] = replace(p.refine, enabled=False)
-    if getattr(args, "hidden_parts", False):
-        top["refine"] = replace(top.get("refine", p.refine), hidden=True)
+    if getattr(args, "no_hidden_parts", False):
+        top["refine"] = replace(top.get("refine", p.refine), hidden=False)
     if args.no_tracking:
         top["tracking"] = replace(p.tracking, enabled=False)
     if args.no_articulation:
