@@ -75,7 +75,7 @@ class RefineParameters:
     hidden_joint : float
         A hidden part must turn about a point fixed in its host: the joint, as
         each of the two carries it, may be this many tolerances apart (RMS).
-        Pieces a flexing trunk sheds slide along it, 4-12 voxels.
+        The pieces a flexing trunk sheds miss any such point by 3.7-12 voxels.
     hidden_size : float
         Fewest surface voxels of a hidden part, as a multiple of the smallest
         new part's: a part too small to pull its host's pose is left to the
