@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from mcubed.bodies import BodyMotion
 from mcubed.refinement import (
@@ -181,20 +182,23 @@ def test_a_rigid_body_gives_no_hidden_part():
     assert added == 0
 
 
-def _block_and_slider(shift: float) -> np.ndarray:
+def _block_and_slider(shift: float, height: int) -> np.ndarray:
     """A fixed block with a smaller one on its top, slid along it by ``shift`` voxels."""
-    volume = np.zeros((70, 30, 30), bool)
+    volume = np.zeros((70, 30, 40), bool)
     volume[5:65, 8:22, 5:15] = True
     start = int(30 + shift)
-    volume[start:start + 14, 10:20, 15:22] = True
+    volume[start:start + 14, 10:20, 15:15 + height] = True
     return volume
 
 
-def test_a_piece_that_slides_along_its_host_is_no_hidden_part():
+@pytest.mark.parametrize("height", [7, 12])
+def test_a_piece_that_slides_along_its_host_is_no_hidden_part(height):
     """The slider's own pose explains it, but it does not turn about a point
     fixed in its host: so drifts a piece registered alone on a surface that
-    deforms, and a skeleton's joints only turn."""
-    volumes = [_block_and_slider(s) for s in [0, 2, 4, 6, 4, 2, 0, -2, -4, -2]]
+    deforms, and a skeleton's joints only turn. The taller slider's slide
+    passes for a turn about a point far off (within the joint tolerance),
+    which is not where the two touch."""
+    volumes = [_block_and_slider(s, height) for s in [0, 2, 4, 6, 4, 2, 0, -2, -4, -2]]
     points, normals, motion, surfaces, reg = _as_one_body(volumes)
     params = RefineParameters()
     labels = np.zeros(len(points), np.int64)

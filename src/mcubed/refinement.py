@@ -275,13 +275,17 @@ def _settle(points, normals, comp, host, labels, motion, surfaces, probe, reg, p
 def _joint_residual(points: np.ndarray, comp: np.ndarray, in_host: np.ndarray, motion: BodyMotion, host: int,
                     probe: list[int]) -> float:
     """How far (RMS over the probe frames, voxels) the last body of ``motion``,
-    the candidate ``comp``, is from turning about a point fixed in ``host``.
+    the candidate ``comp``, is from turning about a point fixed in ``host``
+    (infinite if that point is farther from where the two touch than the
+    candidate is long).
 
     A piece cut off a surface that bends (a flexing trunk) stays on that
     surface whatever it does, and its pose drifts along it; a part turns about
     a joint. The joint is solved as in `mcubed.skeleton.solve_joint`, from the
     voxels where the candidate touches the rest of its host for the directions
-    its motion leaves open.
+    its motion leaves open. A slide passes for a turn about a point far away
+    (the solver buys the translation with small rotations), but a part's
+    joint lies where it meets its host.
     """
     from .skeleton import solve_joint
 
@@ -290,8 +294,11 @@ def _joint_residual(points: np.ndarray, comp: np.ndarray, in_host: np.ndarray, m
     if len(rest):
         close = cKDTree(rest).query(touching, distance_upper_bound=2.0)[0] < np.inf
         touching = touching[close] if close.any() else touching
+    contact = touching.mean(axis=0)
     sub = BodyMotion(motion.rotations[probe], motion.translations[probe])
-    _, residual = solve_joint(sub, host, motion.rotations.shape[1] - 1, touching.mean(axis=0))
+    joint, residual = solve_joint(sub, host, motion.rotations.shape[1] - 1, contact)
+    if np.linalg.norm(joint - contact) > np.ptp(points[comp], axis=0).max():
+        return np.inf
     return residual
 
 
