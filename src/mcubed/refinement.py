@@ -289,7 +289,9 @@ def _joint_residual(points: np.ndarray, comp: np.ndarray, in_host: np.ndarray, m
     """
     from .skeleton import solve_joint
 
-    rest = points[in_host & ~np.isin(np.arange(len(points)), comp)]
+    outside = in_host.copy()
+    outside[comp] = False
+    rest = points[outside]
     touching = points[comp]
     if len(rest):
         close = cKDTree(rest).query(touching, distance_upper_bound=2.0)[0] < np.inf
@@ -341,9 +343,11 @@ def hidden_parts(points: np.ndarray, normals: np.ndarray, labels: np.ndarray, mo
     labels, motion, added
     """
     added = 0
+    if not len(probe):
+        return labels, motion, added
     for host in range(motion.rotations.shape[1]):
         mine = np.flatnonzero(labels == host)
-        if mine.size < 4 * min_size or not len(probe):
+        if mine.size < 4 * min_size:
             continue
         x = points[mine]
         along = (x - x.mean(axis=0)) @ np.linalg.eigh(np.cov(x.T))[1][:, -1]
