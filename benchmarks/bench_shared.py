@@ -71,6 +71,12 @@ def horse(data: Path, resolution: int, params: Parameters) -> None:
                               result.voxel_labels[: result.voxel_label_offsets[1]], grid)
     print(f"  mesh vertices moved by the bodies: RMS {rec.bodies:.1f} ‰ of the bounding-box diagonal "
           f"({rec.n_bodies} bodies), one rigid motion of the whole mesh: {rec.rigid:.1f} ‰")
+    # Body by body: what the recovered poses leave against the best rigid
+    # motion of the same vertices (pose error), and that best (segmentation).
+    print(f"    {'body':16s} {'vertices':>8s} {'recovered ‰':>12s} {'best rigid ‰':>13s} {'share of error²':>16s}")
+    for b in rec.per_body:
+        print(f"    {result.body_names[b.body]:16s} {b.n_vertices:8d} {b.recovered:12.1f} {b.best:13.1f} "
+              f"{100 * b.share:15.1f}%")
     cmp = correspondence_bodies(mesh.vertices, result.body_transforms, np.argwhere(occ[0]),
                                 result.voxel_labels[: result.voxel_label_offsets[1]], grid)
     print(f"  with the vertex correspondence: identification on vertex paths gives "

@@ -398,6 +398,39 @@ def test_mesh_reconstruction_against_one_rigid_motion():
     assert rec.n_bodies == 2
     assert rec.bodies == pytest.approx(0.0, abs=1e-9)
     assert rec.rigid > 10.0  # one rigid motion cannot follow both halves
+    assert [b.body for b in rec.per_body] == [0, 1]
+    assert [b.n_vertices for b in rec.per_body] == [int((~right).sum()), int(right.sum())]
+    assert all(b.recovered == pytest.approx(0.0, abs=1e-9) for b in rec.per_body)
+
+
+def test_mesh_reconstruction_tells_each_body_s_pose_error_from_its_segmentation_error():
+    from mcubed.mesh_scores import mesh_reconstruction
+    from mcubed.volumes import make_grid
+
+    # The halves of the test above; the turning half's recovered transform is
+    # left still (a pose error), and the still half's labels take a slab of the
+    # turning one (a segmentation error no rigid motion can undo).
+    grid = make_grid((20, 10, 10), (-10.0, -5.0, -5.0), 1.0)
+    occupied = np.argwhere(np.ones(grid.shape, bool))
+    labels = (occupied[:, 0] >= 13).astype(np.int64)
+    rng = np.random.default_rng(3)
+    v0 = rng.uniform([-9.5, -4.5, -4.5], [9.5, 4.5, 4.5], size=(400, 3))
+    right = v0[:, 0] >= -0.5
+    vertices = np.repeat(v0[None], 5, axis=0)
+    for t in range(5):
+        a = np.radians(10.0 * t)
+        r = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        vertices[t, right] = v0[right] @ r.T
+    rec = mesh_reconstruction(vertices, np.tile(np.eye(4), (5, 2, 1, 1)), occupied, labels, grid)
+    still, turning = rec.per_body
+    assert turning.best == pytest.approx(0.0, abs=1e-9)  # rigid, only its pose is wrong
+    assert turning.recovered > 10.0
+    assert still.best > 0.5  # holds a slab of the turning half
+    assert still.recovered >= still.best
+    assert still.share + turning.share == pytest.approx(1.0)
+    # The per-body RMS values make up the whole mesh's.
+    total = sum(b.recovered ** 2 * b.n_vertices for b in rec.per_body) / len(v0)
+    assert np.sqrt(total) == pytest.approx(rec.bodies)
 
 
 def test_correspondence_bodies_find_the_rigid_parts_of_vertex_paths():

@@ -12,11 +12,43 @@ the subject's size), against what one rigid motion of the whole mesh leaves.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["MeshReconstruction", "correspondence_bodies", "mesh_reconstruction"]
+__all__ = ["BodyMeshError", "MeshReconstruction", "correspondence_bodies", "mesh_reconstruction"]
+
+
+@dataclass
+class BodyMeshError:
+    """One recovered body's share of `MeshReconstruction.bodies`.
+
+    Tells pose error from segmentation error body by body: ``best`` is what the
+    body's vertices leave under their own best rigid motion per frame, so what
+    ``recovered`` has above it is the recovered poses' fault, and ``best``
+    itself the segmentation's (the vertices given to the body do not move
+    rigidly together).
+
+    Attributes
+    ----------
+    body : int
+        Index of the body in the result.
+    n_vertices : int
+        Mesh vertices that follow it.
+    recovered : float
+        RMS distance of those vertices over all frames under the recovered
+        transforms, per mille of the bounding-box diagonal.
+    best : float
+        The same under the best rigid motion of those vertices per frame.
+    share : float
+        Fraction of the whole mesh's squared error (``bodies``²) that is theirs.
+    """
+
+    body: int
+    n_vertices: int
+    recovered: float
+    best: float
+    share: float
 
 
 @dataclass
@@ -36,11 +68,16 @@ class MeshReconstruction:
         (what a method without bodies could do at best).
     n_bodies : int
         Bodies the vertices were given to.
+    per_body : list of BodyMeshError
+        Each of those bodies' part of ``bodies``, in the order of their indices.
     """
 
     bodies: float
     rigid: float
     n_bodies: int
+    per_body: list[BodyMeshError] = field(default_factory=list)
+
+
 
 
 def mesh_reconstruction(vertices: np.ndarray, body_transforms: np.ndarray, occupied0: np.ndarray,
@@ -71,25 +108,45 @@ def mesh_reconstruction(vertices: np.ndarray, body_transforms: np.ndarray, occup
     per_vertex = rel[:, body]  # [T, V, 4, 4]
     moved = np.einsum("tvij,vj->tvi", per_vertex[..., :3, :3], v[0]) + per_vertex[..., :3, 3]
     diag = float(np.linalg.norm(np.ptp(v[0], axis=0)))
-    err_bodies = np.sqrt(np.mean(np.sum((moved - v) ** 2, axis=-1)))
+    sq = np.sum((moved - v) ** 2, axis=-1).sum(axis=0)  # [V], over frames
+    err_bodies = math.sqrt(float(sq.sum()) / sq.size / v.shape[0])
     err_rigid = _rigid_parts_error(v, np.zeros(v.shape[1], dtype=np.intp))  # all vertices as one
+    ids, best_sq = _rigid_parts_sq(v, body)
+    per_body = []
+    for b, b_sq in zip(ids, best_sq):
+        mine = body == b
+        n = int(mine.sum())
+        own = float(sq[mine].sum())
+        per_body.append(BodyMeshError(
+            body=int(b), n_vertices=n,
+            recovered=1000.0 * math.sqrt(own / (n * v.shape[0])) / diag,
+            best=1000.0 * math.sqrt(b_sq / (n * v.shape[0])) / diag,
+            share=own / float(sq.sum()) if sq.sum() > 0 else 0.0))
     return MeshReconstruction(bodies=1000.0 * err_bodies / diag, rigid=1000.0 * err_rigid / diag,
-                              n_bodies=int(np.unique(body).size))
+                              n_bodies=len(ids), per_body=per_body)
+
+
+def _rigid_parts_sq(v: np.ndarray, body: np.ndarray) -> tuple[np.ndarray, list[float]]:
+    """The parts of ``body`` and, for each, the squared distances (summed over
+    its vertices and all frames) between its vertices and their frame-0
+    positions moved by the part's best rigid motion per frame."""
+    from .bodies import kabsch
+
+    ids = np.unique(body)
+    sq = []
+    for b in ids:
+        part = v[:, body == b]  # [T, n, 3]
+        c = part.mean(axis=1)
+        a, cur = part[0] - c[0], part - c[:, None]
+        r = kabsch(np.einsum("tvi,vj->tij", cur, a))
+        sq.append(float(np.sum((np.einsum("tij,vj->tvi", r, a) + c[:, None] - part) ** 2)))
+    return ids, sq
 
 
 def _rigid_parts_error(v: np.ndarray, body: np.ndarray) -> float:
     """RMS distance (world units) between the vertices and their frame-0
     positions moved by the best rigid motion of each part per frame."""
-    from .bodies import kabsch
-
-    sq = 0.0
-    for b in np.unique(body):
-        part = v[:, body == b]  # [T, n, 3]
-        c = part.mean(axis=1)
-        a, cur = part[0] - c[0], part - c[:, None]
-        r = kabsch(np.einsum("tvi,vj->tij", cur, a))
-        sq += float(np.sum((np.einsum("tij,vj->tvi", r, a) + c[:, None] - part) ** 2))
-    return math.sqrt(sq / (v.shape[0] * v.shape[1]))
+    return math.sqrt(sum(_rigid_parts_sq(v, body)[1]) / (v.shape[0] * v.shape[1]))
 
 
 def correspondence_bodies(vertices: np.ndarray, body_transforms: np.ndarray | None = None,
