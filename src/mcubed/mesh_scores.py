@@ -7,6 +7,9 @@ where every point of the subject goes: moved by the recovered body transforms
 should land where the mesh has them. The error is 1000 × the RMS vertex
 distance over the diagonal of the first frame's bounding box (per mille of
 the subject's size), against what one rigid motion of the whole mesh leaves.
+Body by body (`BodyMeshError`), the same error set against what the body's
+vertices leave under their own best rigid motion tells a body's pose error
+from its segmentation error.
 """
 
 from __future__ import annotations
@@ -78,8 +81,6 @@ class MeshReconstruction:
     per_body: list[BodyMeshError] = field(default_factory=list)
 
 
-
-
 def mesh_reconstruction(vertices: np.ndarray, body_transforms: np.ndarray, occupied0: np.ndarray,
                         labels0: np.ndarray, grid) -> MeshReconstruction:
     """Score recovered body motion on a mesh sequence (see `MeshReconstruction`).
@@ -109,7 +110,7 @@ def mesh_reconstruction(vertices: np.ndarray, body_transforms: np.ndarray, occup
     moved = np.einsum("tvij,vj->tvi", per_vertex[..., :3, :3], v[0]) + per_vertex[..., :3, 3]
     diag = float(np.linalg.norm(np.ptp(v[0], axis=0)))
     sq = np.sum((moved - v) ** 2, axis=-1).sum(axis=0)  # [V], over frames
-    err_bodies = math.sqrt(float(sq.sum()) / sq.size / v.shape[0])
+    err_bodies = math.sqrt(float(sq.sum()) / (v.shape[0] * v.shape[1]))
     err_rigid = _rigid_parts_error(v, np.zeros(v.shape[1], dtype=np.intp))  # all vertices as one
     ids, best_sq = _rigid_parts_sq(v, body)
     per_body = []
