@@ -375,25 +375,37 @@ def test_bad_result_files(tmp_path):
         evaluate(res, gt)
 
 
-def test_mesh_reconstruction_against_one_rigid_motion():
-    from mcubed.mesh_scores import mesh_reconstruction
+def _turning_halves(frames: int = 5):
+    """Two rigid halves of a point set: the left one still, the right one
+    turning about the origin by 10° per frame. Returns the grid, its voxels,
+    the vertices [T, V, 3] and which vertices turn."""
     from mcubed.volumes import make_grid
 
-    # Two rigid halves of a point set: the left one still, the right one turning
-    # about the origin; bodies given by which half a voxel lies in.
     grid = make_grid((20, 10, 10), (-10.0, -5.0, -5.0), 1.0)
     occupied = np.argwhere(np.ones(grid.shape, bool))
-    labels = (occupied[:, 0] >= 10).astype(np.int64)
     rng = np.random.default_rng(3)
     v0 = rng.uniform([-9.5, -4.5, -4.5], [9.5, 4.5, 4.5], size=(400, 3))
     right = v0[:, 0] >= -0.5  # vertex x >= voxel 10's lower face
+    vertices = np.repeat(v0[None], frames, axis=0)
+    for t in range(frames):
+        vertices[t, right] = v0[right] @ _turn_z(10.0 * t).T
+    return grid, occupied, vertices, right
+
+
+def _turn_z(degrees: float) -> np.ndarray:
+    a = np.radians(degrees)
+    return np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_mesh_reconstruction_against_one_rigid_motion():
+    from mcubed.mesh_scores import mesh_reconstruction
+
+    # Bodies given by which half a voxel lies in, moved by the halves' motions.
+    grid, occupied, vertices, right = _turning_halves()
+    labels = (occupied[:, 0] >= 10).astype(np.int64)
     transforms = np.tile(np.eye(4), (5, 2, 1, 1))
-    vertices = np.repeat(v0[None], 5, axis=0)
     for t in range(5):
-        a = np.radians(10.0 * t)
-        r = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
-        transforms[t, 1, :3, :3] = r
-        vertices[t, right] = v0[right] @ r.T
+        transforms[t, 1, :3, :3] = _turn_z(10.0 * t)
     rec = mesh_reconstruction(vertices, transforms, occupied, labels, grid)
     assert rec.n_bodies == 2
     assert rec.bodies == pytest.approx(0.0, abs=1e-9)
@@ -405,22 +417,12 @@ def test_mesh_reconstruction_against_one_rigid_motion():
 
 def test_mesh_reconstruction_tells_each_body_s_pose_error_from_its_segmentation_error():
     from mcubed.mesh_scores import mesh_reconstruction
-    from mcubed.volumes import make_grid
 
-    # The halves of the test above; the turning half's recovered transform is
-    # left still (a pose error), and the still half's labels take a slab of the
-    # turning one (a segmentation error no rigid motion can undo).
-    grid = make_grid((20, 10, 10), (-10.0, -5.0, -5.0), 1.0)
-    occupied = np.argwhere(np.ones(grid.shape, bool))
+    # The turning half's recovered transform is left still (a pose error), and
+    # the still half's labels take a slab of the turning one (a segmentation
+    # error no rigid motion can undo).
+    grid, occupied, vertices, right = _turning_halves()
     labels = (occupied[:, 0] >= 13).astype(np.int64)
-    rng = np.random.default_rng(3)
-    v0 = rng.uniform([-9.5, -4.5, -4.5], [9.5, 4.5, 4.5], size=(400, 3))
-    right = v0[:, 0] >= -0.5
-    vertices = np.repeat(v0[None], 5, axis=0)
-    for t in range(5):
-        a = np.radians(10.0 * t)
-        r = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
-        vertices[t, right] = v0[right] @ r.T
     rec = mesh_reconstruction(vertices, np.tile(np.eye(4), (5, 2, 1, 1)), occupied, labels, grid)
     still, turning = rec.per_body
     assert turning.best == pytest.approx(0.0, abs=1e-9)  # rigid, only its pose is wrong
@@ -429,7 +431,7 @@ def test_mesh_reconstruction_tells_each_body_s_pose_error_from_its_segmentation_
     assert still.recovered >= still.best
     assert still.share + turning.share == pytest.approx(1.0)
     # The per-body RMS values make up the whole mesh's.
-    total = sum(b.recovered ** 2 * b.n_vertices for b in rec.per_body) / len(v0)
+    total = sum(b.recovered ** 2 * b.n_vertices for b in rec.per_body) / vertices.shape[1]
     assert np.sqrt(total) == pytest.approx(rec.bodies)
 
 
