@@ -110,7 +110,8 @@ def mesh_reconstruction(vertices: np.ndarray, body_transforms: np.ndarray, occup
     moved = np.einsum("tvij,vj->tvi", per_vertex[..., :3, :3], v[0]) + per_vertex[..., :3, 3]
     diag = float(np.linalg.norm(np.ptp(v[0], axis=0)))
     sq = np.sum((moved - v) ** 2, axis=-1).sum(axis=0)  # [V], over frames
-    err_bodies = math.sqrt(float(sq.sum()) / (v.shape[0] * v.shape[1]))
+    total = float(sq.sum())
+    err_bodies = math.sqrt(total / (v.shape[0] * v.shape[1]))
     err_rigid = _rigid_parts_error(v, np.zeros(v.shape[1], dtype=np.intp))  # all vertices as one
     ids, best_sq = _rigid_parts_sq(v, body)
     per_body = []
@@ -122,7 +123,7 @@ def mesh_reconstruction(vertices: np.ndarray, body_transforms: np.ndarray, occup
             body=int(b), n_vertices=n,
             recovered=1000.0 * math.sqrt(own / (n * v.shape[0])) / diag,
             best=1000.0 * math.sqrt(b_sq / (n * v.shape[0])) / diag,
-            share=own / float(sq.sum()) if sq.sum() > 0 else 0.0))
+            share=own / total if total > 0 else 0.0))
     return MeshReconstruction(bodies=1000.0 * err_bodies / diag, rigid=1000.0 * err_rigid / diag,
                               n_bodies=len(ids), per_body=per_body)
 
