@@ -270,3 +270,66 @@ def test_a_paddle_lost_by_the_search_is_found_again_at_a_pose_it_held_before():
     unsearched = track_fast_bodies(*args, TrackingParameters(), tracked=fast, searched=np.zeros(2, bool))
     assert rotation_angle_deg(unsearched.rotations[-1, 1] @ truth[-1].T) > 30.0
     assert rotation_angle_deg(unsearched.rotations[1, 1] @ truth[1].T) < 3.0  # tracked all the same
+
+
+def _sliding_scene(slide: float, length: float = 30.0) -> np.ndarray:
+    """The block of `_scene` and a rod along x from the pivot, pulled out along
+    its own axis by ``slide`` voxels (a limb whose attachment glides, as a
+    horse's foreleg does on its trunk)."""
+    ijk = np.indices(SHAPE).reshape(3, -1).T.astype(float)
+    block = np.all(np.abs(ijk - PIVOT - [-8.0, 0.0, 0.0]) <= [7.0, 7.0, 7.0], axis=1)
+    local = ijk - PIVOT - [slide, 0.0, 0.0]
+    rod = (local[:, 0] >= 0) & (local[:, 0] <= length) & (np.abs(local[:, 1]) <= 1.5) & (np.abs(local[:, 2]) <= 1.5)
+    return (block | rod).reshape(SHAPE)
+
+
+def test_a_tracked_limb_that_slid_along_its_axis_is_found_without_the_anchor():
+    from mcubed.tracking import slide_tracked
+
+    slides = [0.0, 4.0, 6.0, 8.0, 8.0, 0.0]
+    templates, surfaces = pivot_scene_surfaces([_sliding_scene(s) for s in slides], PIVOT[0])  # block 0, rod 1
+    # The tracking held the rod at its joint: where it was in frame 0.
+    anchored = pivot_scene_motion(np.tile(np.eye(3), (len(slides), 1, 1)), PIVOT)
+    reg, params = RegistrationParameters(), TrackingParameters()
+    rod = np.array([False, True])
+    found = slide_tracked(templates, surfaces, anchored, rod, reg, params)
+    for t, s in enumerate(slides):
+        assert rotation_angle_deg(found.rotations[t, 1]) < 3.0, t
+        # To the score's precision: a slide of less than its 1.5-voxel
+        # tolerance leaves no point off the surface.
+        np.testing.assert_allclose(found.translations[t, 1], [s, 0.0, 0.0], atol=1.5, err_msg=str(t))
+    # Where the anchored pose fits, it is kept as it is; the block is not searched.
+    for t in (0, 5):
+        assert np.array_equal(found.rotations[t], anchored.rotations[t])
+        assert np.array_equal(found.translations[t], anchored.translations[t])
+    assert np.array_equal(found.translations[:, 0], anchored.translations[:, 0])
+    # Only the slid starts reach the far poses: ICP from the anchored pose alone
+    # leaves the rod's ends a few voxels off, where trimming drops them.
+    near = slide_tracked(templates, surfaces, anchored, rod, reg, replace(params, slides=(0.2,)))
+    assert abs(near.translations[3, 1, 0] - 8.0) > 4.0
+    assert slide_tracked(templates, surfaces, anchored, rod, reg, replace(params, slides=())) is anchored
+
+    # A rod too short for its smallest slide to exceed the score's tolerance
+    # (a tenth of a voxel per spread here) is not slid at all.
+    short, _ = pivot_scene_surfaces([_sliding_scene(s, length=5.0) for s in slides], PIVOT[0])
+    assert slide_tracked(short, surfaces, anchored, rod, reg, params) is anchored
+
+
+def test_slides_are_chosen_over_the_sequence_not_frame_by_frame():
+    from mcubed.tracking import _steady_path
+
+    # Two choices per frame for one body: 0 stays put, 1 is slid by one spread.
+    # Frame by frame the slid one fits a hair better every other frame; over
+    # the sequence that is not worth jumping for, while a long stretch where it
+    # fits much better is.
+    frames = 12
+    cost = np.zeros((frames, 2, 1))
+    cost[::2, 1, 0] = -0.01
+    cost[1::2, 1, 0] = 0.05
+    cost[6:, 1, 0] = -0.2
+    offset = np.zeros((frames, 2, 1))
+    offset[:, 1, 0] = 1.0
+    assert list(_steady_path(cost, offset, 0.0)[:, 0]) == [1, 0, 1, 0, 1, 0, 1, 1, 1, 1, 1, 1]
+    assert list(_steady_path(cost, offset, 0.1)[:, 0]) == [0] * 6 + [1] * 6
+    # On a tie the lower choice (the tracked pose) is kept.
+    assert not _steady_path(np.zeros((4, 3, 2)), np.zeros((4, 3, 2)), 0.1).any()

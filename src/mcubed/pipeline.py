@@ -89,7 +89,15 @@ from .skeleton import (
 )
 from .smoothing import smooth_motion
 from .surface import frame_voxels, occupancy_crop, occupied_voxels
-from .tracking import TargetTrees, TrackingParameters, fast_bodies, lost_bodies, track_fast_bodies, tracking_fit
+from .tracking import (
+    TargetTrees,
+    TrackingParameters,
+    fast_bodies,
+    lost_bodies,
+    slide_tracked,
+    track_fast_bodies,
+    tracking_fit,
+)
 from .volumes import Grid, VolumeSequence
 
 #: What runs the per-frame stages (`mcubed.parallel`).
@@ -732,7 +740,9 @@ def _track_fast(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotio
 
     Where the tracking fits poorly, their joints are solved again from a
     tracking without the joint anchor (``skeleton_of`` of that motion), and the
-    tracking from those joints is kept if it fits better.
+    tracking from those joints is kept if it fits better. The kept tracking's
+    poses are then searched once more without the anchor, slid along each
+    body's long axis (`mcubed.tracking.slide_tracked`).
     """
     reg, tracking = params.registration, params.tracking
     moving = tracked & (skeleton.parents >= 0)  # a root is never tracked
@@ -741,6 +751,18 @@ def _track_fast(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotio
     # Every tracking and score below starts from the same slow bodies' poses:
     # each frame's target is built once (per process).
     targets = TargetTrees()
+    kept = _anchored_tracking(templates, surfaces, motion, skeleton, skeleton_of, tracked, moving, reference,
+                              params, engine, searched, targets)
+    return slide_tracked(templates, surfaces, kept, moving, reg, tracking, reference, targets, searched)
+
+
+def _anchored_tracking(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotion, skeleton: Skeleton,
+                       skeleton_of: Callable[[BodyMotion], Skeleton], tracked: np.ndarray, moving: np.ndarray,
+                       reference: ReferenceLabels, params: Parameters, engine: Engine, searched: np.ndarray | None,
+                       targets: TargetTrees) -> BodyMotion:
+    """`_track_fast`'s tracking anchored at the skeleton's joints or, where that
+    fits poorly, at the joints solved again from the free tracking."""
+    reg, tracking = params.registration, params.tracking
     # The tracking without the anchor does not depend on the anchored one: it
     # runs beside it on another core, and is stopped if it is not needed.
     variants = [tracking, replace(tracking, anchor_weight=0.0)] if tracking.free_joints else [tracking]

@@ -60,6 +60,26 @@ off in half of the frames); on the quadruped (seed 0) four are, at 0.11 to
 two fast legs. The pipeline searches for only the fast bodies from the turned
 and remembered starts (``searched``): a slow body is found again from its
 previous pose, and the searches nearly doubled the quadruped's tracking time.
+
+A joint anchor holds a limb where its parent's pose carries the joint, and a
+real joint need not stay put there: a horse's foreleg hangs from a shoulder
+blade that glides on the trunk, and the galloping trunk flexes while its pose
+is one rigid motion. On the horse at 128³ the best rigid poses of a leg's
+vertices and of the trunk's disagree at any fixed joint by up to 5 to 16
+voxels, and the anchored pose of the back left leg slid along the leg by up to
+9 voxels, where its own best rigid pose leaves no template point off the
+surface. ICP from the anchored pose does not find that: the leg's sides leave
+a slide along it free, and its far end lies beyond the trimming distance. So
+each fast body's tracked pose is searched once more without the anchor, from
+starts slid along its long axis by ``slides`` spreads (standard deviations of
+its template along that axis) either way, and the slides are chosen over the
+sequence (`slide_tracked`). A body is only slid where the smallest slide is
+at least the score's tolerance: shorter limbs' slides are within the score's
+noise (on the solid CMU walk and the human's visual hull at 2 cm, whose fast
+bodies are 2.5 to 4.6 voxels in spread, sliding them lost a key joint and
+took one seed's joints over the acceleration bar). On the horse this brought
+the mesh error from 27.8 to 25.7 ‰ at 128³ and from 25.9 to 25.2 ‰ at 112³
+(at 96³ no leg is long enough).
 """
 
 from __future__ import annotations
@@ -124,6 +144,18 @@ class TrackingParameters:
         Bodies whose registered poses leave more than this fraction of their
         template off the surface in half of the frames or more are lost, and
         tracked however slowly they seem to move (`lost_bodies`; 1: none).
+    slides : tuple of float
+        Distances, in standard deviations of a tracked body's template along
+        its long axis, by which its tracked pose is slid both ways along that
+        axis to start a search without the joint anchor (`slide_tracked`;
+        empty: none).
+    slide_iterations : int
+        ICP iterations from each slid start.
+    slide_steadiness : float
+        Cost of a change in a body's slide from one frame to the next, per
+        spread, against the fraction of its template off the surface: the
+        slides are chosen over the whole sequence (`_steady_path`), so that a
+        limb does not jitter along its axis where its fit hardly tells.
     """
 
     enabled: bool = True
@@ -138,6 +170,9 @@ class TrackingParameters:
     joint_move: float = 1.5
     memory_starts: int = 4
     lost_above: float = 0.1
+    slides: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8)
+    slide_iterations: int = 4
+    slide_steadiness: float = 0.1
 
 
 def fast_bodies(templates: Templates, motion: BodyMotion, params: TrackingParameters) -> np.ndarray:
@@ -390,3 +425,107 @@ def track_fast_bodies(templates: Templates, surfaces: FrameSurfaces, motion: Bod
                 if all(np.trace(q.T @ rel) < spacing for q in kept):
                     kept.append(rel)
     return BodyMotion(rot, trans)
+
+
+def slide_tracked(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotion, tracked: np.ndarray,
+                  reg: RegistrationParameters, params: TrackingParameters,
+                  reference_labels: ReferenceLabels | None = None,
+                  targets: TargetTrees | None = None, searched: np.ndarray | None = None) -> BodyMotion:
+    """The tracked bodies' poses searched once more without the joint anchor,
+    from starts slid along each body's long axis (see the module notes).
+
+    Parameters
+    ----------
+    templates, surfaces : Templates, FrameSurfaces
+    motion : BodyMotion
+        The tracking's poses.
+    tracked : ndarray [B] bool
+        The tracked bodies (the others are the slow ones, whose surface is
+        taken out of the target with ``reference_labels``).
+    reg : RegistrationParameters
+    params : TrackingParameters
+        ``slides``, ``slide_iterations`` and ``slide_steadiness``;
+        ``exclusive_radius`` for the target.
+    reference_labels : ReferenceLabels, optional
+    targets : TargetTrees, optional
+        Targets already built from these slow bodies' poses.
+    searched : ndarray [B] bool, optional
+        The tracked bodies to search (default: all of them).
+
+    Returns
+    -------
+    BodyMotion
+        Per body and frame, the tracked pose or one of the slid starts'
+        results: over the sequence, the fewest template points off the target
+        plus ``slide_steadiness`` per spread of change in the slide between
+        frames, the tracked pose on a tie. The same object when no body is
+        long enough to slide.
+    """
+    ids = np.flatnonzero(tracked if searched is None else tracked & searched)
+    if not params.slides or not ids.size:
+        return motion
+    axis = np.zeros((len(ids), 3))
+    spread = np.zeros(len(ids))
+    for i, b in enumerate(ids):
+        pts = templates.points[templates.body == b]
+        if len(pts) >= 4:
+            w, e = np.linalg.eigh(np.cov(pts.T))
+            axis[i], spread[i] = e[:, -1], np.sqrt(max(float(w[-1]), 0.0))
+    # A slide finer than the score's tolerance cannot be told from none.
+    long = min(params.slides) * spread >= reg.min_trim_voxels
+    ids, axis, spread = ids[long], axis[long], spread[long]
+    if not ids.size:
+        return motion
+    sub = templates.take(ids)
+    steps = np.concatenate([[0.0], np.ravel([(s, -s) for s in params.slides])])
+    k, n, frames = len(steps), len(ids), motion.n_frames
+    copies = sub.repeat(k)  # every start of every body in one batch, as in `_best_start`
+    icp = replace(reg, iterations=params.slide_iterations)
+    slow = np.flatnonzero(~tracked)
+    targets = targets or TargetTrees()
+    centre = np.array([sub.points[sub.body == i].mean(axis=0) for i in range(n)])
+    # Per frame, choice 0 is the tracked pose and 1..k the slid starts' results.
+    cand_r = np.repeat(motion.rotations[:, None, ids], k + 1, axis=1)  # [T, k+1, n, 3, 3]
+    cand_t = np.repeat(motion.translations[:, None, ids], k + 1, axis=1)
+    cost = np.full((frames, k + 1, n), np.inf)
+    cost[:, 0] = 0.0
+    offset = np.zeros((frames, k + 1, n))  # along the axis from the tracked pose, in spreads
+    for t in range(frames):
+        if len(surfaces.points[t]) == 0:
+            continue
+        tree = targets.get(surfaces, t, reference_labels, motion.rotations[t], motion.translations[t], slow,
+                           params.exclusive_radius)
+        r0, t0 = motion.rotations[t, ids], motion.translations[t, ids]
+        unit = np.einsum("bij,bj->bi", r0, axis)
+        starts_t = (t0[None] + steps[:, None, None] * (unit * spread[:, None])[None]).reshape(k * n, 3)
+        r, tr, _ = register_frame(copies, tree, np.tile(r0, (k, 1, 1)), starts_t, icp)
+        cand_r[t, 1:], cand_t[t, 1:] = r.reshape(k, n, 3, 3), tr.reshape(k, n, 3)
+        cost[t, 0] = outlier_fraction(sub, tree, r0, t0, reg.min_trim_voxels)
+        cost[t, 1:] = outlier_fraction(copies, tree, r, tr, reg.min_trim_voxels).reshape(k, n)
+        moved = np.einsum("cbij,bj->cbi", cand_r[t], centre) + cand_t[t]
+        offset[t] = np.einsum("cbi,bi->cb", moved - moved[:1], unit) / np.maximum(spread, 1e-9)
+    pick = _steady_path(cost, offset, params.slide_steadiness)
+    rows = np.arange(n)
+    rot, trans = motion.rotations.copy(), motion.translations.copy()
+    rot[:, ids] = cand_r[np.arange(frames)[:, None], pick, rows]
+    trans[:, ids] = cand_t[np.arange(frames)[:, None], pick, rows]
+    return BodyMotion(rot, trans)
+
+
+def _steady_path(cost: np.ndarray, offset: np.ndarray, weight: float) -> np.ndarray:
+    """Per body, the choice per frame [T, n] that minimises the summed ``cost``
+    [T, C, n] plus ``weight`` times the summed change of ``offset`` [T, C, n]
+    from frame to frame (dynamic programming over the frames); the lowest
+    choice on a tie."""
+    frames, choices, n = cost.shape
+    total = cost[0].copy()
+    back = np.zeros((frames, choices, n), dtype=np.intp)
+    for t in range(1, frames):
+        step = total[None] + weight * np.abs(offset[t][:, None] - offset[t - 1][None])  # [new, old, n]
+        back[t] = np.argmin(step, axis=1)
+        total = cost[t] + np.min(step, axis=1)
+    path = np.empty((frames, n), dtype=np.intp)
+    path[-1] = np.argmin(total, axis=0)
+    for t in range(frames - 1, 0, -1):
+        path[t - 1] = back[t, path[t], np.arange(n)]
+    return path
