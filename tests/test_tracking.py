@@ -9,6 +9,7 @@ import pytest
 from analytic import pivot_scene_motion, pivot_scene_surfaces, rotation_angle_deg
 
 from mcubed.bodies import BodyMotion
+from mcubed.errors import ParameterError
 from mcubed.labelling import ReferenceLabels
 from mcubed.parallel import Processes, Threads
 from mcubed.pipeline import Parameters, _track_fast
@@ -313,6 +314,8 @@ def test_a_tracked_limb_that_slid_along_its_axis_is_found_without_the_anchor():
     # (a tenth of a voxel per spread here) is not slid at all.
     short, _ = pivot_scene_surfaces([_sliding_scene(s, length=5.0) for s in slides], PIVOT[0])
     assert slide_tracked(short, surfaces, anchored, rod, reg, params) is anchored
+    with pytest.raises(ParameterError, match="slides must be positive"):
+        Parameters(tracking=TrackingParameters(slides=(0.0, 0.4))).validate()
 
 
 def test_slides_are_chosen_over_the_sequence_not_frame_by_frame():

@@ -184,6 +184,8 @@ class Parameters:
             raise ParameterError("levels and depth must be non-negative")
         if not 0 <= self.speck_fraction < 1:
             raise ParameterError("speck fraction must be at least 0 and below 1")
+        if any(s <= 0 for s in self.tracking.slides) or self.tracking.slide_steadiness < 0:
+            raise ParameterError("tracking slides must be positive and their steadiness non-negative")
 
 
 @dataclass
