@@ -319,7 +319,7 @@ def test_a_tracked_limb_that_slid_along_its_axis_is_found_without_the_anchor():
 
 
 def test_slides_are_chosen_over_the_sequence_not_frame_by_frame():
-    from mcubed.tracking import _steady_path
+    from mcubed.steady import steady_path
 
     # Two choices per frame for one body: 0 stays put, 1 is slid by one spread.
     # Frame by frame the slid one fits a hair better every other frame; over
@@ -332,7 +332,7 @@ def test_slides_are_chosen_over_the_sequence_not_frame_by_frame():
     cost[6:, 1, 0] = -0.2
     offset = np.zeros((frames, 2, 1))
     offset[:, 1, 0] = 1.0
-    assert list(_steady_path(cost, offset, 0.0)[:, 0]) == [1, 0, 1, 0, 1, 0, 1, 1, 1, 1, 1, 1]
-    assert list(_steady_path(cost, offset, 0.1)[:, 0]) == [0] * 6 + [1] * 6
+    assert list(steady_path(cost, offset, 0.0)[:, 0]) == [1, 0, 1, 0, 1, 0, 1, 1, 1, 1, 1, 1]
+    assert list(steady_path(cost, offset, 0.1)[:, 0]) == [0] * 6 + [1] * 6
     # On a tie the lower choice (the tracked pose) is kept.
-    assert not _steady_path(np.zeros((4, 3, 2)), np.zeros((4, 3, 2)), 0.1).any()
+    assert not steady_path(np.zeros((4, 3, 2)), np.zeros((4, 3, 2)), 0.1).any()

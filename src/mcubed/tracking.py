@@ -100,6 +100,7 @@ from .registration import (
     register_frame,
     rodrigues,
 )
+from .steady import steady_path
 
 
 @dataclass(frozen=True)
@@ -154,7 +155,7 @@ class TrackingParameters:
     slide_steadiness : float
         Cost of a change in a body's slide from one frame to the next, per
         spread, against the fraction of its template off the surface: the
-        slides are chosen over the whole sequence (`_steady_path`), so that a
+        slides are chosen over the whole sequence (`mcubed.steady`), so that a
         limb does not jitter along its axis where its fit hardly tells.
     """
 
@@ -504,28 +505,9 @@ def slide_tracked(templates: Templates, surfaces: FrameSurfaces, motion: BodyMot
         cost[t, 1:] = outlier_fraction(copies, tree, r, tr, reg.min_trim_voxels).reshape(k, n)
         moved = np.einsum("cbij,bj->cbi", cand_r[t], centre) + cand_t[t]
         offset[t] = np.einsum("cbi,bi->cb", moved - moved[:1], unit) / np.maximum(spread, 1e-9)
-    pick = _steady_path(cost, offset, params.slide_steadiness)
+    pick = steady_path(cost, offset, params.slide_steadiness)
     rows = np.arange(n)
     rot, trans = motion.rotations.copy(), motion.translations.copy()
     rot[:, ids] = cand_r[np.arange(frames)[:, None], pick, rows]
     trans[:, ids] = cand_t[np.arange(frames)[:, None], pick, rows]
     return BodyMotion(rot, trans)
-
-
-def _steady_path(cost: np.ndarray, offset: np.ndarray, weight: float) -> np.ndarray:
-    """Per body, the choice per frame [T, n] that minimises the summed ``cost``
-    [T, C, n] plus ``weight`` times the summed change of ``offset`` [T, C, n]
-    from frame to frame (dynamic programming over the frames); the lowest
-    choice on a tie."""
-    frames, choices, n = cost.shape
-    total = cost[0].copy()
-    back = np.zeros((frames, choices, n), dtype=np.intp)
-    for t in range(1, frames):
-        step = total[None] + weight * np.abs(offset[t][:, None] - offset[t - 1][None])  # [new, old, n]
-        back[t] = np.argmin(step, axis=1)
-        total = cost[t] + np.min(step, axis=1)
-    path = np.empty((frames, n), dtype=np.intp)
-    path[-1] = np.argmin(total, axis=0)
-    for t in range(frames - 1, 0, -1):
-        path[t - 1] = back[t, path[t], np.arange(n)]
-    return path
