@@ -87,7 +87,9 @@ def print_row(r: dict) -> None:
     )
     print(f"{'':16s}ms/frame by stage: {stages}")
     print(f"{'':16s}body poses at the true joints: {_fmt(r['pose_error_voxels'])} vox, "
-          f"root {_fmt(r['root_pose_error_voxels'])} vox")
+          f"root {_fmt(r['root_pose_error_voxels'])} vox; joints accelerate {_fmt(r['accel_ratio'])}× "
+          f"the truth's; largest turn between frames {_fmt(r['turn_max_deg'], '.0f')}° "
+          f"(truth {_fmt(r['gt_turn_max_deg'], '.0f')}°)")
     if r["missed"]:
         print(f"{'':16s}missed: {', '.join(r['missed'])}")
 

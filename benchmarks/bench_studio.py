@@ -11,8 +11,9 @@ per view, five frames), the time per frame of rendering, silhouettes + carving
 and the pipeline, and, as `mcubed evaluate` computes them against the studio's
 ground truth, the key joints (shoulders, elbows, hips, knees) found and their
 mean error, all joints, the bone lengths' variation, the joints'
-acceleration over the truth's, the segmentation's F and the body poses' error
-at the true joints (voxels), the truth's labels carried onto the hull's voxels
+acceleration over the truth's, the segmentation's F, the body poses' error
+at the true joints (voxels), the largest turn of a body relative to its
+parent between two frames (degrees; the truth's is printed below it), the truth's labels carried onto the hull's voxels
 (its phantom volume unscored; `mcubed.evaluate.carried_labels`).
 
 Subjects: the CMU 131_01 walk from ``../shared/data`` (default when present;
@@ -204,7 +205,7 @@ def run_studio(args, studio_arg: Path | None):
               f"{'×'.join(map(str, g.shape))} voxels of {g.voxel_size:g}: {carve_ms:.0f} ms/frame, "
               f"{summary['occupied_mean']:.0f} voxels per frame")
         print(f"  {'joints':13s} {'key found':>9s} {'key err':>8s} {'all found':>9s} {'err':>7s} "
-              f"{'bone CV med/max %':>17s} {'accel x':>7s} {'F':>6s} {'poses':>5s} {'ms/frame':>8s}")
+              f"{'bone CV med/max %':>17s} {'accel x':>7s} {'F':>6s} {'poses':>5s} {'turn°':>5s} {'ms/frame':>8s}")
         default_ev = None
         chosen = _parameters(args)
         for mode, params in {"default": chosen, "paper joints": replace(chosen, joints="paper")}.items():
@@ -216,10 +217,10 @@ def run_studio(args, studio_arg: Path | None):
                   f"{ev.n_found:>4d}/{ev.n_gt_joints:<4d} {_f(ev.mean_error_world, '.4f'):>7s} "
                   f"{_f(ev.bone_cv_median_pct, '.2f'):>8s}/{_f(ev.bone_cv_max_pct, '.2f'):<8s} "
                   f"{_f(ev.accel_ratio, '.2f'):>7s} {_f(ev.f_measure, '.3f'):>6s} "
-                  f"{_f(ev.pose_error_voxels, '.2f'):>5s} {ms:8.0f}", flush=True)
+                  f"{_f(ev.pose_error_voxels, '.2f'):>5s} {_f(ev.turn_max_deg, '.0f'):>5s} {ms:8.0f}", flush=True)
             if mode == "default":
                 print(f"  {'':13s} key joints missed: {', '.join(ev.key_missed) or 'none'}; "
-                      f"{result.n_bodies} bodies")
+                      f"{result.n_bodies} bodies; the truth's largest turn {_f(ev.gt_turn_max_deg, '.0f')}°")
                 default_ev = ev
     return default_ev
 

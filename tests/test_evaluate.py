@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -152,6 +153,38 @@ def test_body_poses_are_scored_at_the_true_joints_they_hold():
     res["body_transforms"] = np.zeros_like(tr)
     with pytest.raises(InputError, match="not invertible"):
         evaluate(res, gt)
+
+
+def test_a_limb_spun_about_its_bone_shows_in_the_turns_not_the_joints():
+    gt = make_gt(n_frames=12, voxel_size=0.02)
+    truth = evaluate(gt, gt)
+    # The truth's own largest turn: a body relative to its parent between frames.
+    rot = gt.body_transforms[..., :3, :3]
+    rel = np.einsum("tji,tjk->tik", rot[:, 3], rot[:, 4])  # the knee's body relative to the hip's
+    step = np.degrees(Rotation.from_matrix(np.einsum("tji,tjk->tik", rel[:-1], rel[1:])).magnitude())
+    assert truth.turn_max_deg == pytest.approx(truth.gt_turn_max_deg)
+    assert truth.gt_turn_max_deg >= step.max() - 1e-9
+    assert truth.turn_jumps == 0
+    # A steady figure, turning as one by 1° a frame, whose result spins the
+    # lower leg (body 4, from which no joint hangs) by 170° about its bone, the
+    # line through its joint, in frame 6 alone: no joint moves.
+    steady = np.tile(np.eye(4), (12, len(NAMES), 1, 1))
+    steady[:, :, :3, :3] = Rotation.from_rotvec(np.outer(np.radians(np.arange(12.0)), [1.0, 0.0, 0.0])
+                                                ).as_matrix()[:, None]
+    gt = replace(gt, body_transforms=steady)
+    res = as_result(gt)
+    pivot, spin = np.eye(4), np.eye(4)
+    pivot[:3, 3] = REST[4]
+    spin[:3, :3] = Rotation.from_rotvec(np.radians(170.0) * np.array([0.0, 0.0, 1.0])).as_matrix()
+    res["body_transforms"][6, 4] = res["body_transforms"][6, 4] @ pivot @ spin @ np.linalg.inv(pivot)
+    ev = evaluate(res, gt)
+    assert ev.mean_error_voxels == pytest.approx(0, abs=1e-12) and ev.n_found == 5
+    assert ev.gt_turn_max_deg == pytest.approx(1.0)
+    assert ev.turn_max_deg == pytest.approx(170.0, abs=1.0)
+    assert ev.turn_jumps == 2  # into frame 6 and out of it
+    assert "Turns" in format_evaluation(ev)
+    del res["body_transforms"]
+    assert evaluate(res, gt).turn_max_deg is None
 
 
 def test_missing_joint_is_reported():

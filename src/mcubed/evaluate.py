@@ -19,6 +19,10 @@ Figures
 * Bone lengths: coefficient of variation over frames (a rigid skeleton has 0).
 * Smoothness: mean joint acceleration against the ground truth's.
 * Body poses: each body's motion at the true joints it holds.
+* Turns: the largest turn of a body relative to its parent from one frame to
+  the next, and how many turns exceed twice the truth's largest. A limb's spin
+  about its own bone moves no joint, so only this sees it; an animator's rig
+  shows it.
 
 A result on another grid than the truth (a studio's visual hulls) has the
 truth's labels carried onto its own voxels first (`carried_labels`). Mesh
@@ -142,6 +146,10 @@ class Evaluation:
     # body poses, measured at the true joints each body carries (`_pose_errors`)
     pose_error_voxels: float | None = None
     root_pose_error_voxels: float | None = None
+    # turns relative to the parent between consecutive frames (`_turns`)
+    turn_max_deg: float | None = None
+    gt_turn_max_deg: float | None = None
+    turn_jumps: int | None = None
 
 
 # --------------------------------------------------------------------------- loading
@@ -390,6 +398,22 @@ def _bone_cv(pos: np.ndarray, parents: np.ndarray, scale: float) -> tuple[float 
     if not cvs:
         return None, None
     return float(np.median(cvs)), float(np.max(cvs))
+
+
+def _turns(transforms: np.ndarray | None, parents: np.ndarray) -> np.ndarray | None:
+    """Angles (degrees) [T-1, B] by which each body turns relative to its
+    parent (the world for a root) between consecutive frames, from transforms
+    [T, B, 4, 4] whose bodies are the joints ``parents`` turn; None without
+    them."""
+    if transforms is None or transforms.ndim != 4 or transforms.shape[1] != len(parents) or len(transforms) < 2:
+        return None
+    r = np.asarray(transforms, dtype=float)[..., :3, :3]
+    rel = r.copy()
+    child = np.flatnonzero(parents >= 0)
+    rel[:, child] = np.einsum("tbji,tbjk->tbik", r[:, parents[child]], r[:, child])  # R_parent^T R_body
+    step = np.einsum("tbji,tbjk->tbik", rel[:-1], rel[1:])
+    cos = (np.trace(step, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
 def _mean_accel(pos: np.ndarray) -> float | None:
@@ -667,6 +691,8 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0, volumes=Non
 
     cv_med, cv_max = _bone_cv(res.joint_positions, res.joint_parents, voxel)
     gcv_med, gcv_max = _bone_cv(gt_pos, np.asarray(gt.joint_parents), voxel)
+    turns = _turns(res.body_transforms, res.joint_parents)
+    gt_turns = _turns(np.asarray(gt.body_transforms, dtype=float), np.asarray(gt.joint_parents))
     return Evaluation(
         result=res.source,
         ground_truth=gt_source,
@@ -707,6 +733,9 @@ def evaluate(result, ground_truth, found_radius_voxels: float = 5.0, volumes=Non
         accel_ratio=accel_ratio,
         pose_error_voxels=pose_err,
         root_pose_error_voxels=root_pose_err,
+        turn_max_deg=None if turns is None else float(turns.max(initial=0.0)),
+        gt_turn_max_deg=None if gt_turns is None else float(gt_turns.max(initial=0.0)),
+        turn_jumps=None if turns is None or gt_turns is None else int(np.sum(turns > 2.0 * gt_turns.max(initial=0.0))),
     )
 
 
@@ -781,6 +810,9 @@ def headline_figures(ev: Evaluation) -> dict:
         "bone_cv_median_pct": ev.bone_cv_median_pct,
         "pose_error_voxels": ev.pose_error_voxels,
         "root_pose_error_voxels": ev.root_pose_error_voxels,
+        "accel_ratio": ev.accel_ratio,
+        "turn_max_deg": ev.turn_max_deg,
+        "gt_turn_max_deg": ev.gt_turn_max_deg,
     }
 
 
@@ -871,5 +903,9 @@ def format_evaluation(ev: Evaluation) -> str:
         "",
         "Body poses (the true joints each body holds, carried by its motion; median over frames, voxels)",
         f"  mean over bodies {_f(ev.pose_error_voxels, '.2f')}, root {_f(ev.root_pose_error_voxels, '.2f')}",
+        "",
+        "Turns (a body relative to its parent, from one frame to the next; largest, degrees)",
+        f"  result {_f(ev.turn_max_deg, '.1f')}, ground truth {_f(ev.gt_turn_max_deg, '.1f')}; "
+        f"turns over twice the truth's largest: {_f(ev.turn_jumps, 'd')}",
     ]
     return "\n".join(lines)
