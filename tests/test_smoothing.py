@@ -109,3 +109,31 @@ def test_frame_zero_stays_the_reference():
     out = smooth_motion(BodyMotion(rot, trans), np.array([[5.0, 5.0, 5.0]]))
     np.testing.assert_allclose(out.rotations[0, 0], np.eye(3), atol=1e-12)
     np.testing.assert_allclose(out.translations[0, 0], 0.0, atol=1e-12)
+
+
+def test_a_bone_spun_about_itself_keeps_its_smoothed_direction():
+    # A limb swinging smoothly about z whose poses also spin about its own bone
+    # (x) at random, as a round limb's registration leaves them: the child's
+    # joint, carried along the bone, should follow the smooth swing.
+    rng = np.random.default_rng(5)
+    n = 60
+    swing = Rotation.from_rotvec(np.outer(np.sin(np.linspace(0, 3, n)), [0, 0, 1])).as_matrix()
+    spin = Rotation.from_rotvec(np.outer(rng.uniform(-2.5, 2.5, n), [1, 0, 0])).as_matrix()
+    spin[0] = np.eye(3)
+    rot = (swing @ spin)[:, None]
+    joint = np.array([[0.0, 0.0, 0.0]])
+    bone = np.array([[12.0, 0.0, 0.0]])
+    motion = BodyMotion(rot, np.zeros((n, 1, 3)))
+    truth = swing @ bone[0]
+    plain = smooth_motion(motion, joint).rotations[:, 0] @ bone[0]
+    carried = smooth_motion(motion, joint, bone).rotations[:, 0] @ bone[0]
+    # The bone goes where its own path, smoothed, goes (within the smoother's
+    # bias at the ends of the sequence); the projection of the entries' smooth
+    # swings it by voxels.
+    alone, _ = whittaker_gcv(rot[:, 0] @ bone[0], pin_first=True)
+    np.testing.assert_allclose(carried, 12.0 * alone / np.linalg.norm(alone, axis=1, keepdims=True), atol=1e-9)
+    assert np.abs(carried - truth).max() < 0.6
+    assert np.abs(plain - truth).max() > 3.0
+    np.testing.assert_allclose(np.linalg.norm(carried, axis=1), 12.0)
+    out = smooth_motion(motion, joint, bone).rotations
+    np.testing.assert_allclose(out @ np.swapaxes(out, -1, -2), np.broadcast_to(np.eye(3), out.shape), atol=1e-9)

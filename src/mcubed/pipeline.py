@@ -887,7 +887,7 @@ def _run(volumes: VolumeSequence, params: Parameters, show_progress: bool, engin
     # smoothing, which needs the frames evenly spaced in time.
     full_motion = expand_motion(motion, present, n_full, skeleton.joints)
     smooth = params.smoothing and params.joints != "paper"
-    articulated = smooth_motion(full_motion, skeleton.joints) if smooth else full_motion
+    articulated = smooth_motion(full_motion, skeleton.joints, skeleton.bones()) if smooth else full_motion
     if params.joints == "paper":
         # Bodies that the refinement found in the voxels have no ellipsoids;
         # their joints are the motion's.

@@ -79,6 +79,22 @@ class Skeleton:
     contact: np.ndarray
     joint_residuals: np.ndarray
 
+    def bones(self) -> np.ndarray:
+        """Each body's bone [B, 3]: from its joint to its one child's joint, in
+        the reference frame; zeros for a body with no child or several."""
+        return child_bones(self.parents, self.joints)
+
+
+def child_bones(parents: np.ndarray, joints: np.ndarray) -> np.ndarray:
+    """`Skeleton.bones` of a tree ``parents`` [B] with ``joints`` [B, 3]."""
+    parents = np.asarray(parents)
+    bones = np.zeros((len(parents), 3))
+    children = np.bincount(parents[parents >= 0], minlength=len(parents))
+    for c in np.flatnonzero(parents >= 0):
+        if children[parents[c]] == 1:
+            bones[parents[c]] = joints[c] - joints[parents[c]]
+    return bones
+
 
 def contact_counts(points: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
     """Touching voxel pairs between labelled sets (26-connectivity) [n, n].

@@ -22,6 +22,12 @@ diagonal, so both the fit and the GCV score cost O(T log T) per λ (Garcia,
 values", CSDA 2010). GCV needs no noise level, frame rate or window length: a
 galloping leg keeps its fast turns, a resting one loses its jitter. The smoothed
 rotations are projected back onto SO(3), so poses stay rigid.
+
+A body's bone to its one child's joint is smoothed on its own, as the joint
+paths are, and the body's smoothed rotation turned to carry it there: where a
+limb's registration spun it about its bone (a turn its voxels do not show), the
+rotation's entries are noisy where the bone is not, and their projection
+would swing the child's joint.
 """
 
 from __future__ import annotations
@@ -148,7 +154,24 @@ def _nearest_rotations(m: np.ndarray) -> np.ndarray:
     return u @ vt
 
 
-def smooth_motion(motion: BodyMotion, centers: np.ndarray) -> BodyMotion:
+def _carrying(rotations: np.ndarray, bone: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """``rotations`` [T, 3, 3] each turned the least way that makes it carry
+    ``bone`` [3] along ``direction`` [T, 3] (left as they are where the two
+    are nearly opposite)."""
+    v = rotations @ bone
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    w = direction / np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
+    k, c = np.cross(v, w), np.einsum("ti,ti->t", v, w)
+    cross = np.zeros((len(v), 3, 3))  # [k]×, the turn from v to w is I + [k]× + [k]×² / (1 + c)
+    cross[:, 0, 1], cross[:, 0, 2], cross[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    cross -= cross.transpose(0, 2, 1)
+    apart = c > -0.99
+    turn = np.eye(3) + cross + cross @ cross / np.where(apart, 1.0 + c, 1.0)[:, None, None]
+    turn[~apart] = np.eye(3)
+    return turn @ rotations
+
+
+def smooth_motion(motion: BodyMotion, centers: np.ndarray, bones: np.ndarray | None = None) -> BodyMotion:
     """Every body's poses smoothed over time (see the module docstring).
 
     Parameters
@@ -158,6 +181,15 @@ def smooth_motion(motion: BodyMotion, centers: np.ndarray) -> BodyMotion:
         A point of each body in the reference frame (its joint): its path is
         what is smoothed, rather than the translation, which is the path of the
         grid origin, a long lever away, that every rotation error swings.
+    bones : ndarray [B, 3], optional
+        Each body's bone in the reference frame, to its one child's joint
+        (`mcubed.skeleton.Skeleton.bones`; zeros for none). The bone's
+        direction is smoothed on its own, with its own λ, and the smoothed
+        rotation of the body turned the least way that makes it carry the bone
+        along it. The rotation's entries average poses turned far apart about
+        the bone where its registration spun it (a spin the voxels do not show,
+        `mcubed.spins`): their λ is chosen for that noise, and their projection
+        onto the rotations swings the bone, and with it the child's joint.
 
     Rotations and paths get a λ each, as their noise differs in kind and
     units. Frame 0 keeps the identity poses of the reference frame: both
@@ -172,4 +204,8 @@ def smooth_motion(motion: BodyMotion, centers: np.ndarray) -> BodyMotion:
         path = motion.rotations[:, b] @ centers[b] + motion.translations[:, b]
         paths[:, b], _ = whittaker_gcv(path, pin_first=True)
     rotations = _nearest_rotations(rotations)
+    if bones is not None:
+        for b in np.flatnonzero(np.any(bones != 0, axis=1)):
+            direction, _ = whittaker_gcv(motion.rotations[:, b] @ bones[b], pin_first=True)
+            rotations[:, b] = _carrying(rotations[:, b], bones[b], direction)
     return BodyMotion(rotations, paths - np.einsum("tbij,bj->tbi", rotations, centers))
