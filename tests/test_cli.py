@@ -303,6 +303,8 @@ def test_run_options_reach_the_parameters():
     assert parameters_from_args(build_parser().parse_args(["run", "x", "--out", "o"])).refine.hidden
     plain = parameters_from_args(build_parser().parse_args(["run", "x", "--out", "o", "--no-hidden-parts"]))
     assert not plain.refine.hidden and plain.refine.enabled
+    spun = parameters_from_args(build_parser().parse_args(["run", "x", "--out", "o", "--no-steady-spins"]))
+    assert not spun.spins.enabled and spun.tracking.enabled
     if hasattr(p, "workers"):
         args = build_parser().parse_args(["run", "x", "--out", "o", "--workers", "1"])
         assert parameters_from_args(args).workers == 1

@@ -88,6 +88,7 @@ from .skeleton import (
     paper_joints,
 )
 from .smoothing import smooth_motion
+from .spins import SpinParameters, steady_spins
 from .surface import frame_voxels, occupancy_crop, occupied_voxels
 from .tracking import (
     TargetTrees,
@@ -121,6 +122,9 @@ class Parameters:
     articulation : ArticulationParameters
         Poses registered again with the joints held together
         (`mcubed.articulation`; not with ``joints="paper"``).
+    spins : SpinParameters
+        The bodies' turns about their own bones, where the voxels do not show
+        them, held steady (`mcubed.spins`; not with ``joints="paper"``).
     joints : str
         ``"motion"`` (default) or ``"paper"`` (see `mcubed.skeleton`).
     smoothing : bool
@@ -157,6 +161,7 @@ class Parameters:
     refine: RefineParameters = field(default_factory=RefineParameters)
     tracking: TrackingParameters = field(default_factory=TrackingParameters)
     articulation: ArticulationParameters = field(default_factory=ArticulationParameters)
+    spins: SpinParameters = field(default_factory=SpinParameters)
     joints: str = "motion"
     smoothing: bool = True
     iterative: bool = True
@@ -186,6 +191,8 @@ class Parameters:
             raise ParameterError("speck fraction must be at least 0 and below 1")
         if any(s <= 0 for s in self.tracking.slides) or self.tracking.slide_steadiness < 0:
             raise ParameterError("tracking slides must be positive and their steadiness non-negative")
+        if self.spins.turns < 1 or self.spins.margin < 0 or self.spins.steadiness < 0:
+            raise ParameterError("spin turns must be at least 1, their margin and steadiness non-negative")
 
 
 @dataclass
@@ -713,6 +720,10 @@ def articulate(bodies: RegisteredBodies, samples: Samples, params: Parameters, e
             # The same bodies touch: only the joints are solved again.
             motion = articulated
             skeleton = skeleton_of(motion, contact=skeleton.contact)
+        # Last, with the joints settled: each limb's turn about its bone that
+        # its voxels do not show, held steady (`mcubed.spins`).
+        motion = steady_spins(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg.min_trim_voxels,
+                              params.spins)
     # Renumber bodies in tree order: root first, parents before children.
     order = np.array(skeleton.order)
     rank = np.empty(n_bodies, dtype=np.intp)

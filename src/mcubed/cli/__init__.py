@@ -148,6 +148,9 @@ def build_parser() -> argparse.ArgumentParser:
     skel.add_argument("--no-articulation", action="store_true",
                       help="keep every body's own registered poses instead of registering them again "
                            "with the joints held together (mcubed.articulation)")
+    skel.add_argument("--no-steady-spins", action="store_true",
+                      help="keep each limb's registered turns about its own bone, where its voxels do "
+                           "not show them, instead of holding them steady (mcubed.spins)")
     skel.add_argument("--no-smoothing", action="store_true",
                       help="keep every frame's registered body poses as they are (default: "
                            "smooth them over time, the strength chosen by cross-validation)")

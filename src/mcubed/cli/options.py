@@ -160,6 +160,8 @@ def parameters_from_args(args: argparse.Namespace):
         top["tracking"] = replace(p.tracking, enabled=False)
     if args.no_articulation:
         top["articulation"] = replace(p.articulation, enabled=False)
+    if getattr(args, "no_steady_spins", False):
+        top["spins"] = replace(p.spins, enabled=False)
     if args.no_smoothing:
         top["smoothing"] = False
     # noise (robustness branch)
