@@ -69,6 +69,19 @@ def kabsch(h: np.ndarray) -> np.ndarray:
     return (u * fix[..., None, :]) @ vt
 
 
+def frame_turns(rotations: np.ndarray, parents: np.ndarray, bodies: np.ndarray | None = None) -> np.ndarray:
+    """Angles [T-1, n] (radians) by which ``bodies`` (default: all) turn relative
+    to their parents (the world for a root) between consecutive frames, from
+    rotations [T, B, 3, 3]."""
+    parents = np.asarray(parents)
+    b = np.arange(len(parents)) if bodies is None else np.asarray(bodies)
+    rel = rotations[:, b].copy()
+    child = parents[b] >= 0
+    rel[:, child] = np.einsum("tbji,tbjk->tbik", rotations[:, parents[b[child]]], rotations[:, b[child]])
+    step = np.einsum("tbji,tbjk->tbik", rel[:-1], rel[1:])
+    return np.arccos(np.clip((np.trace(step, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0))
+
+
 def axis_weights(radii: np.ndarray) -> np.ndarray:
     """How well each principal axis direction is defined, from the radii [..., 3].
 

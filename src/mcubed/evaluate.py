@@ -41,6 +41,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from .bodies import frame_turns
 from .errors import InputError
 from .groundtruth import GroundTruth
 
@@ -402,18 +403,12 @@ def _bone_cv(pos: np.ndarray, parents: np.ndarray, scale: float) -> tuple[float 
 
 def _turns(transforms: np.ndarray | None, parents: np.ndarray) -> np.ndarray | None:
     """Angles (degrees) [T-1, B] by which each body turns relative to its
-    parent (the world for a root) between consecutive frames, from transforms
-    [T, B, 4, 4] whose bodies are the joints ``parents`` turn; None without
-    them."""
+    parent between consecutive frames (`mcubed.bodies.frame_turns`), from
+    transforms [T, B, 4, 4] whose bodies are the joints ``parents`` turn; None
+    without them."""
     if transforms is None or transforms.ndim != 4 or transforms.shape[1] != len(parents) or len(transforms) < 2:
         return None
-    r = np.asarray(transforms, dtype=float)[..., :3, :3]
-    rel = r.copy()
-    child = np.flatnonzero(parents >= 0)
-    rel[:, child] = np.einsum("tbji,tbjk->tbik", r[:, parents[child]], r[:, child])  # R_parent^T R_body
-    step = np.einsum("tbji,tbjk->tbik", rel[:-1], rel[1:])
-    cos = (np.trace(step, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    return np.degrees(frame_turns(np.asarray(transforms, dtype=float)[..., :3, :3], parents))
 
 
 def _mean_accel(pos: np.ndarray) -> float | None:

@@ -40,7 +40,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .articulation import tree_levels
-from .bodies import BodyMotion
+from .bodies import BodyMotion, frame_turns
 from .registration import FrameSurfaces, Templates, outlier_fraction
 from .skeleton import child_bones
 from .steady import steady_path
@@ -190,18 +190,10 @@ def steady_spins(templates: Templates, surfaces: FrameSurfaces, motion: BodyMoti
         rot[:, ids] = new_r
         for i, b in enumerate(ids):
             mine, kids = [b], list(np.flatnonzero(parents == b))
-            old, new = _frame_turns(before, parents, mine + kids), _frame_turns(rot, parents, mine + kids)
+            old, new = frame_turns(before, parents, mine + kids), frame_turns(rot, parents, mine + kids)
             if not (new[:, 0].sum() < old[:, 0].sum() and np.all(new.max(axis=0) <= old.max(axis=0) + 1e-6)):
                 rot[:, b] = before[:, b]
             else:
                 trans[:, b] = new_t[:, i]
     return BodyMotion(rot, trans)
 
-
-def _frame_turns(rot: np.ndarray, parents: np.ndarray, bodies: list) -> np.ndarray:
-    """Angles [T-1, n] (radians) by which ``bodies`` turn relative to their
-    parents between consecutive frames, from rotations [T, B, 3, 3]."""
-    b = np.asarray(bodies)
-    rel = np.einsum("tbji,tbjk->tbik", rot[:, parents[b]], rot[:, b])
-    step = np.einsum("tbji,tbjk->tbik", rel[:-1], rel[1:])
-    return np.arccos(np.clip((np.trace(step, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0))
