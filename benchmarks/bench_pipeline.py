@@ -11,6 +11,12 @@ Usage::
     python benchmarks/bench_pipeline.py --json results.json
     python benchmarks/bench_pipeline.py --repeat 1          # one run per case (quicker)
     python benchmarks/bench_pipeline.py --resolutions 128 --seeds 0,1,2,3 --repeat 1
+    python benchmarks/bench_pipeline.py --resolutions 128 --seeds 0,1,2,3 --repeat 1 --no-steady-spins
+
+Beside the joints' acceleration over the truth's, each row gives the largest
+turn of a body relative to its parent between two frames, of the registered
+poses (``body_transforms``, what `mcubed evaluate` scores) and of the smoothed
+motion the BVH is written from, and the truth's.
 
 Times are wall-clock seconds of this process on this machine; the rendering of
 the volumes is not counted.
@@ -22,9 +28,11 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 
 import numpy as np
 
+from mcubed.bodies import frame_turns
 from mcubed.cli.options import subject_list
 from mcubed.evaluate import evaluate, headline_figures
 from mcubed.export import motion_arrays
@@ -56,6 +64,9 @@ def bench(subject: str, resolution: int, frames: int, params: Parameters, repeat
     runs.sort(key=lambda r: r[0])
     seconds, result = runs[len(runs) // 2]
     ev = evaluate(motion_arrays(result), gt)
+    # The evaluation's turns are of the registered poses (body_transforms);
+    # the BVH is written from the smoothed motion.
+    smoothed_turns = np.degrees(frame_turns(result.motion.rotations, result.skeleton.parents))
     return {
         "subject": subject,
         "seed": seed,
@@ -64,6 +75,7 @@ def bench(subject: str, resolution: int, frames: int, params: Parameters, repeat
         "voxels_per_frame": int(occupancy[0].sum()),
         "bodies": result.n_bodies,
         **headline_figures(ev),
+        "bvh_turn_max_deg": float(smoothed_turns.max(initial=0.0)),
         "seconds": seconds,
         "ms_per_frame": 1000.0 * seconds / frames,
         "runs_ms_per_frame": [1000.0 * r[0] / frames for r in runs],
@@ -88,8 +100,8 @@ def print_row(r: dict) -> None:
     print(f"{'':16s}ms/frame by stage: {stages}")
     print(f"{'':16s}body poses at the true joints: {_fmt(r['pose_error_voxels'])} vox, "
           f"root {_fmt(r['root_pose_error_voxels'])} vox; joints accelerate {_fmt(r['accel_ratio'])}× "
-          f"the truth's; largest turn between frames {_fmt(r['turn_max_deg'], '.0f')}° "
-          f"(truth {_fmt(r['gt_turn_max_deg'], '.0f')}°)")
+          f"the truth's; largest turn between frames {_fmt(r['turn_max_deg'], '.0f')}°, "
+          f"in the BVH's smoothed motion {_fmt(r['bvh_turn_max_deg'], '.0f')}° (truth {_fmt(r['gt_turn_max_deg'], '.0f')}°)")
     if r["missed"]:
         print(f"{'':16s}missed: {', '.join(r['missed'])}")
 
@@ -122,7 +134,12 @@ def main(argv=None) -> int:
                     help="comma-separated generator seeds (differently phased motions); "
                          "with several, a line of totals per subject and grid follows")
     ap.add_argument("--json", help="also write the figures to this JSON file")
+    ap.add_argument("--no-steady-spins", action="store_true",
+                    help="keep the limbs' registered turns about their bones (mcubed run --no-steady-spins)")
     args = ap.parse_args(argv)
+    params = Parameters()
+    if args.no_steady_spins:
+        params = replace(params, spins=replace(params.spins, enabled=False))
     rows = []
     print(PAPER_TABLE_1)
     seeds = [int(v) for v in args.seeds.split(",")]
@@ -130,7 +147,7 @@ def main(argv=None) -> int:
         for res in (int(r) for r in args.resolutions.split(",")):
             group = []
             for seed in seeds:
-                row = bench(subject, res, args.frames, Parameters(), args.repeat, seed)
+                row = bench(subject, res, args.frames, params, args.repeat, seed)
                 if len(seeds) > 1:
                     print(f"seed {seed}:", end=" ")
                 print_row(row)
