@@ -23,7 +23,10 @@ more of the template is off the surface than under the frame's best
 candidate, beyond ``margin`` (fits that close are not told apart), plus
 ``steadiness`` per radian of change in the twist between frames. It never
 changes the twist between two frames by more than the registered poses do
-there, or one candidate step: it can steady a spin but never start one. Every
+there, or one candidate step: it can steady a spin but never start one. And
+a body's new twists are kept only where they make its turns from frame to
+frame smaller in all and leave no turn larger, its own or a child's (a turn
+about a bone also turns what hangs from it). Every
 turn is about the joint, so the skeleton's joints, and the bones' lengths, stay
 where they were. The reference frame's poses are its voxels' own, and stay the
 identity.
@@ -60,7 +63,9 @@ class SpinParameters:
         full turn, the registered pose (no turn) among them.
     margin : float
         Fraction of a body's template: candidates that leave at most this much
-        more of it off the surface than the frame's best are not told apart.
+        more of it off the surface than the frame's best are not told apart,
+        and the turns that leave at most this much of it off its own
+        reference-frame surface are those its shape does not show.
     steadiness : float
         Cost of a change of one radian in a body's twist between consecutive
         frames, against the fraction of its template off the surface (0.05: a
