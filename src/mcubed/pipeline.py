@@ -723,7 +723,7 @@ def articulate(bodies: RegisteredBodies, samples: Samples, params: Parameters, e
         # Last, with the joints settled: each limb's turn about its bone that
         # its voxels do not show, held steady (`mcubed.spins`).
         motion = steady_spins(templates, surfaces, motion, skeleton.parents, skeleton.joints, reg.min_trim_voxels,
-                              params.spins)
+                              params.spins, engine=engine)
     # Renumber bodies in tree order: root first, parents before children.
     order = np.array(skeleton.order)
     rank = np.empty(n_bodies, dtype=np.intp)

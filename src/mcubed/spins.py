@@ -44,6 +44,7 @@ from scipy.spatial.transform import Rotation
 
 from .articulation import tree_levels
 from .bodies import BodyMotion, frame_turns
+from .parallel import Threads, stage_task
 from .registration import FrameSurfaces, Templates, outlier_fraction
 from .skeleton import child_bones
 from .steady import steady_path
@@ -115,9 +116,24 @@ def _turned(rot: np.ndarray, trans: np.ndarray, spin: np.ndarray, pivot: np.ndar
     return r, fixed - np.einsum("...bij,bj->...bi", r, pivot)
 
 
+#: Template points per body that the candidates are scored on.
+_SCORED_POINTS = 100
+
+
+@stage_task("skeleton")
+def _frame_scores(t: int, copies: Templates, surfaces: FrameSurfaces, rot: np.ndarray, trans: np.ndarray,
+                  spin: np.ndarray, pivot: np.ndarray, scored: np.ndarray, tol: float) -> np.ndarray:
+    """The share of each ``scored`` candidate's template off frame ``t``'s
+    surface (0 in a frame without voxels), the poses [T, m] turned by ``spin``."""
+    if not len(surfaces.points[t]):
+        return np.zeros(len(scored))
+    r, tr = _turned(rot[t], trans[t], spin, pivot)
+    return outlier_fraction(copies, surfaces.tree(t), r.reshape(-1, 3, 3)[scored], tr.reshape(-1, 3)[scored], tol)
+
+
 def steady_spins(templates: Templates, surfaces: FrameSurfaces, motion: BodyMotion, parents: np.ndarray,
                  joints: np.ndarray, tol: float, params: SpinParameters = SpinParameters(),
-                 reference: int = 0) -> BodyMotion:
+                 reference: int = 0, engine=None) -> BodyMotion:
     """The bodies' twists about their bones chosen steady over the sequence
     (see the module notes).
 
@@ -134,6 +150,9 @@ def steady_spins(templates: Templates, surfaces: FrameSurfaces, motion: BodyMoti
     params : SpinParameters
     reference : int
         The reference frame.
+    engine : Threads or DaskEngine, optional
+        Scores the frames (default `mcubed.parallel.Threads`); the result does
+        not depend on it.
 
     Returns
     -------
@@ -145,6 +164,13 @@ def steady_spins(templates: Templates, surfaces: FrameSurfaces, motion: BodyMoti
     turnable = (parents >= 0) & (length > 2.0 * tol)
     if not params.enabled or params.turns < 1 or not turnable.any():
         return motion
+    engine = engine or Threads()
+    # A hundred points per body count a template's share off the surface to a
+    # percent, finer than the margin: four times fewer queries than the
+    # registration's templates.
+    templates = Templates.from_labels(templates.points, templates.normals, templates.body, templates.n_bodies,
+                                      _SCORED_POINTS)
+    surfaces.build_trees()  # before the workers fork, so that they inherit the trees
     rot, trans = motion.rotations.copy(), motion.translations.copy()
     frames = rot.shape[0]
     turns = 2.0 * np.pi * np.arange(params.turns) / params.turns  # turn 0: the registered pose
@@ -166,16 +192,16 @@ def steady_spins(templates: Templates, surfaces: FrameSurfaces, motion: BodyMoti
             continue
         ids, spin, selfsame = ids[keep], spin[:, keep], selfsame[:, keep]
         m, par, axis, pivot = len(ids), parents[ids], axes[ids], joints[ids]
-        copies = templates.take(ids).repeat(k)
+        # Only those candidates are scored in the other frames.
+        scored = np.flatnonzero(selfsame.ravel())
+        copies = templates.take(ids).repeat(k).take(scored)
         rel = np.einsum("tbji,tbjk->tbik", rot[:, par], rot[:, ids])  # R_parent^T R_body
         twist = _twists(rel, axis)[:, None, :] + turns[None, :, None]  # [T, k, m]
-        off = np.zeros((frames, k, m))
-        for t in range(frames):
-            if len(surfaces.points[t]):
-                r, tr = _turned(rot[t, ids], trans[t, ids], spin, pivot)
-                off[t] = outlier_fraction(copies, surfaces.tree(t), r.reshape(-1, 3, 3), tr.reshape(-1, 3),
-                                          tol).reshape(k, m)
-        off[:, ~selfsame] = np.inf
+        off = np.full((frames, k * m), np.inf)
+        off[:, scored] = np.stack(list(engine.map(_frame_scores, range(frames), gil_bound=True, copies=copies,
+                                                  surfaces=surfaces, rot=rot[:, ids], trans=trans[:, ids],
+                                                  spin=spin, pivot=pivot, scored=scored, tol=tol)))
+        off = off.reshape(frames, k, m)
         cost = np.maximum(off - off.min(axis=1, keepdims=True) - params.margin, 0.0)
         cost[reference, 1:] = np.inf  # the templates are the reference frame's own voxels
         # No change of twist between two frames larger than the registered
