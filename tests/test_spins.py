@@ -9,6 +9,7 @@ import pytest
 from analytic import pivot_scene_motion, pivot_scene_surfaces, rotation_angle_deg
 
 from mcubed.errors import ParameterError
+from mcubed.parallel import Threads
 from mcubed.pipeline import Parameters
 from mcubed.registration import outlier_fraction
 from mcubed.spins import SpinParameters, bone_axes, steady_spins
@@ -69,6 +70,10 @@ def test_a_round_limb_spun_at_random_by_its_registration_is_held_steady():
         # Every turn is about the joint, which stays where it was.
         np.testing.assert_allclose(steady.rotations[t, 1] @ PIVOT + steady.translations[t, 1],
                                    registered.rotations[t, 1] @ PIVOT + registered.translations[t, 1], atol=1e-9)
+    # The frames are scored on forked workers; in one thread, the same result.
+    serial = steady_spins(templates, surfaces, registered, PARENTS, JOINTS, TOL, engine=Threads(workers=1))
+    np.testing.assert_array_equal(serial.rotations, steady.rotations)
+    np.testing.assert_array_equal(serial.translations, steady.translations)
     # The block, the root, is never turned; the reference frame keeps its identity.
     assert np.array_equal(steady.rotations[:, 0], registered.rotations[:, 0])
     assert np.array_equal(steady.rotations[0], registered.rotations[0])
