@@ -184,17 +184,18 @@ def steady_spins(templates: Templates, surfaces: FrameSurfaces, motion: BodyMoti
         # for a round limb, a half turn for a flat one, none for most torsos).
         spin = _spins(turns, axes[ids])
         r, tr = _turned(rot[reference, ids], trans[reference, ids], spin, joints[ids])
-        copies = templates.take(ids).repeat(k)
-        selfsame = outlier_fraction(copies, surfaces.tree(reference), r.reshape(-1, 3, 3), tr.reshape(-1, 3),
+        every = templates.take(ids).repeat(k)
+        selfsame = outlier_fraction(every, surfaces.tree(reference), r.reshape(-1, 3, 3), tr.reshape(-1, 3),
                                     tol).reshape(k, -1) <= params.margin
         keep = selfsame[1:].any(axis=0)
         if not keep.any():
             continue
+        # Only those candidates are scored in the other frames (copy c of body
+        # i is row c·m + i, before and after the bodies left alone are dropped).
+        copies = every.take(np.flatnonzero((selfsame & keep).ravel()))
         ids, spin, selfsame = ids[keep], spin[:, keep], selfsame[:, keep]
         m, par, axis, pivot = len(ids), parents[ids], axes[ids], joints[ids]
-        # Only those candidates are scored in the other frames.
         scored = np.flatnonzero(selfsame.ravel())
-        copies = templates.take(ids).repeat(k).take(scored)
         rel = np.einsum("tbji,tbjk->tbik", rot[:, par], rot[:, ids])  # R_parent^T R_body
         twist = _twists(rel, axis)[:, None, :] + turns[None, :, None]  # [T, k, m]
         off = np.full((frames, k * m), np.inf)
